@@ -1,0 +1,392 @@
+"""The RL-RVO multi-robot navigation environment: gymnax-style and functional.
+
+``env = NavigationEnv(scenario)`` holds only static structure (the scenario generator and
+``kappa``); every number lives in :class:`EnvParams`, a pytree passed explicitly::
+
+    env = NavigationEnv(CircleScenario(num_robots=10))
+    params = EnvParams.train()
+    obs, state = env.reset(key, params)
+    obs, state, reward, terminated, truncated, info = env.step(key, state, action, params)
+
+One environment has ``N`` robot slots (an axis of every array, with an active mask);
+``jax.vmap`` over ``reset``/``step`` batches environments. Each robot is an agent:
+``reward``, ``terminated`` and ``truncated`` have shape ``(N,)``.
+
+Episode rules (SPEC sections 1-4): a robot *terminates* the step it reaches its goal or
+collides, then stops and stays as a static obstacle. The episode ends when no robot is
+moving, at the first collision when ``reset_on_collision``, or after ``max_steps``; the
+robots still moving then are *truncated* (their return should be bootstrapped). ``step``
+resets finished episodes automatically and puts the pre-reset observation in
+``info["final_observation"]``; ``step_env`` never resets.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from rvojax import geometry as geo
+from rvojax import kinematics as kin
+from rvojax.observation import (
+    NEIGHBOUR_DIM,
+    PROPRIO_DIM,
+    Observation,
+    build_observation,
+    desired_velocity,
+    neighbour_terms,
+)
+from rvojax.reward import RewardParams, rvo_reward
+from rvojax.scenarios import Scenario
+from rvojax.validation import ConfigError, check_range
+
+Array = jax.Array
+
+ACTION_DIM = 2
+
+
+@struct.dataclass
+class EnvParams:
+    """Every constant of the simulator (SPEC sections 1-4). Units: m, s, m/s, rad.
+
+    The defaults are the authors' training setting; :meth:`train` and :meth:`evaluation`
+    are the two presets. All fields are pytree leaves (vmappable), none changes a shape.
+
+    Attributes:
+      dt: control period (s).
+      safety_margin: added to the body radius to get the virtual collision radius
+        ``R_c`` used in the observation and reward (0.1 train, 0.2 authors' tests).
+      collision_margin: a collision is counted at ``distance <= r_i + margin + r_j``
+        (robot-segment: ``<= r_i + margin``). 0.1 in training, 0 (true contact) in
+        evaluation.
+      sensing_range: ``d_l``, neighbours' centres within this distance are sensed (m).
+      max_velocity_component: the per-axis box on the commanded velocity (m/s).
+      max_speed: the speed limit applied after the box (m/s).
+      desired_speed: speed of the desired velocity toward the goal (m/s).
+      max_angular_speed: ``omega_max`` (rad/s), clipped on both sides.
+      turn_time_constant: ``tau`` of paper eq. 4 (s).
+      heading_deadband: ``|delta|`` below which ``omega = 0`` (rad).
+      stop_speed: commands at or below this speed stop the robot (m/s).
+      arc_threshold: ``|omega|`` from which the exact arc is integrated (rad/s).
+      action_scale: ``mu`` in ``v_cmd = v + mu * a`` (0.5 in the authors' training).
+      goal_tolerance: a robot within this distance of its goal has arrived (m).
+      max_steps: episode step limit (150 train, 300 evaluation).
+      reset_on_collision: end the episode at the first collision.
+      disc_horizon: expected collision times at or beyond this count as none, for discs
+        and robots (s).
+      segment_horizon: the same for line segments (s).
+      inverse_time_offset: the 0.2 in ``r_e = 1 / (t_e + 0.2)`` (s).
+      reward: :class:`~rvojax.reward.RewardParams`.
+    """
+
+    dt: float = 0.1
+    safety_margin: float = 0.1
+    collision_margin: float = 0.1
+    sensing_range: float = 4.0
+    max_velocity_component: float = 1.5
+    max_speed: float = 1.5
+    desired_speed: float = 1.5
+    max_angular_speed: float = 1.5
+    turn_time_constant: float = 0.2
+    heading_deadband: float = 0.1
+    stop_speed: float = 0.02
+    arc_threshold: float = 0.01
+    action_scale: float = 0.5
+    goal_tolerance: float = 0.1
+    max_steps: int = 150
+    reset_on_collision: bool = True
+    disc_horizon: float = 5.0
+    segment_horizon: float = 1.0
+    inverse_time_offset: float = 0.2
+    reward: RewardParams = RewardParams()
+
+    def __post_init__(self) -> None:
+        o = "EnvParams"
+        check_range(o, "dt", self.dt, 0.0, 1.0, low_open=True)
+        for name in ("safety_margin", "collision_margin", "stop_speed", "arc_threshold"):
+            check_range(o, name, getattr(self, name), 0.0, 10.0)
+        for name in (
+            "sensing_range", "max_velocity_component", "max_speed", "desired_speed",
+            "max_angular_speed", "turn_time_constant", "action_scale", "goal_tolerance",
+            "disc_horizon", "segment_horizon", "inverse_time_offset",
+        ):
+            check_range(o, name, getattr(self, name), 0.0, 1e4, low_open=True)
+        check_range(o, "heading_deadband", self.heading_deadband, 0.0, 3.14159266)
+        check_range(o, "max_steps", self.max_steps, 1, 10**7, integer=True)
+
+    @classmethod
+    def train(cls, **overrides: Any) -> EnvParams:
+        """The authors' training setting (SPEC sections 1-2): margin 0.1 m counted as a
+        collision, goal tolerance 0.1 m, 150-step episodes, ``mu = 0.5``."""
+        return cls(**overrides)
+
+    @classmethod
+    def evaluation(cls, **overrides: Any) -> EnvParams:
+        """The paper's test protocol (SPEC section 7, the authors' test scripts): true
+        body contact counts as collision, goal tolerance 0.2 m, 300-step episodes,
+        safety margin 0.2 m. ``action_scale`` must match the policy's training value."""
+        values = dict(
+            collision_margin=0.0, goal_tolerance=0.2, max_steps=300, safety_margin=0.2
+        )
+        values.update(overrides)
+        return cls(**values)
+
+    def replace(self, **changes: Any) -> EnvParams:  # typed wrapper of flax's replace
+        return dataclasses.replace(self, **changes)
+
+
+@struct.dataclass
+class EnvState:
+    """State of one environment with ``N`` robot slots, ``S`` segments, ``M`` discs.
+
+    Attributes:
+      position: ``(N, 2)`` (m).
+      heading: ``(N,)`` (rad).
+      velocity: ``(N, 2)`` actual world-frame velocity ``v (cos theta, sin theta)`` (m/s).
+      command: ``(N, 2)`` velocity commanded at the last step, zero after reset (m/s).
+      goal: ``(N, 2)`` (m).
+      radius: ``(N,)`` body radii (m).
+      active: ``(N,)`` bool robot slots in use.
+      arrived: ``(N,)`` bool robots that reached their goal this episode.
+      collided: ``(N,)`` bool robots that collided this episode.
+      segment, segment_mask, disc_position, disc_radius, disc_mask: static obstacles.
+      step: ``()`` int32 steps taken in this episode.
+    """
+
+    position: Array
+    heading: Array
+    velocity: Array
+    command: Array
+    goal: Array
+    radius: Array
+    active: Array
+    arrived: Array
+    collided: Array
+    segment: Array
+    segment_mask: Array
+    disc_position: Array
+    disc_radius: Array
+    disc_mask: Array
+    step: Array
+
+    @property
+    def stopped(self) -> Array:
+        """``(N,)`` robots that no longer move (arrived or collided)."""
+        return self.arrived | self.collided
+
+    @property
+    def moving(self) -> Array:
+        """``(N,)`` active robots still navigating: the agents that act next step."""
+        return self.active & ~self.arrived & ~self.collided
+
+
+def collision_flags(state: EnvState, margin: float | Array) -> Array:
+    """``(N,)`` bool: each active robot's body inflated by ``margin`` touches another
+    active robot's body, a static disc or a line segment."""
+    p, r = state.position, state.radius
+    n = p.shape[0]
+    gap = geo.norm(p[None, :, :] - p[:, None, :])
+    limit = r[:, None] + margin + r[None, :]
+    others = state.active[None, :] & ~jnp.eye(n, dtype=bool)
+    robot_hit = jnp.any(others & (gap <= limit), axis=1)
+    disc_gap = geo.norm(state.disc_position[None, :, :] - p[:, None, :])
+    disc_limit = r[:, None] + margin + state.disc_radius[None, :]
+    disc_hit = jnp.any(state.disc_mask[None, :] & (disc_gap <= disc_limit), axis=1)
+    seg_gap = geo.point_segment_distance(
+        p[:, None, :], state.segment[None, :, 0, :], state.segment[None, :, 1, :]
+    )
+    seg_hit = jnp.any(state.segment_mask[None, :] & (seg_gap <= (r + margin)[:, None]), axis=1)
+    return state.active & (robot_hit | disc_hit | seg_hit)
+
+
+class NavigationEnv:
+    """Functional multi-robot navigation environment over a scenario generator.
+
+    Args:
+      scenario: a generator from :mod:`rvojax.scenarios` (fixes ``N``, ``S``, ``M``).
+      kappa: neighbour slots in the observation (the paper's 5).
+    """
+
+    def __init__(self, scenario: Scenario, kappa: int = 5) -> None:
+        check_range("NavigationEnv", "kappa", kappa, 1, 64, integer=True)
+        self.scenario = scenario
+        self.kappa = int(kappa)
+
+    def __repr__(self) -> str:
+        return f"NavigationEnv({self.scenario!r}, kappa={self.kappa})"
+
+    @property
+    def num_slots(self) -> int:
+        return self.scenario.num_slots
+
+    @property
+    def num_agents(self) -> int:
+        return self.scenario.num_slots
+
+    @property
+    def default_params(self) -> EnvParams:
+        return EnvParams.train()
+
+    @property
+    def observation_shapes(self) -> dict[str, tuple[int, ...]]:
+        n, k = self.num_slots, self.kappa
+        return {
+            "proprio": (n, PROPRIO_DIM),
+            "neighbours": (n, k, NEIGHBOUR_DIM),
+            "neighbour_mask": (n, k),
+        }
+
+    @property
+    def action_shape(self) -> tuple[int, int]:
+        """Per-environment action ``(N, 2)``: velocity increments scaled by ``mu``."""
+        return (self.num_slots, ACTION_DIM)
+
+    def check_params(self, params: EnvParams) -> None:
+        """Raise :class:`ConfigError` if ``params`` cannot work with this scenario."""
+        if not isinstance(params, EnvParams):
+            raise ConfigError(f"expected EnvParams, got {type(params).__name__}")
+
+    def observe(self, state: EnvState, params: EnvParams) -> Observation:
+        """Observation of every robot in ``state`` (pure; ``(N, ...)`` arrays)."""
+        return build_observation(
+            state.position, state.heading, state.velocity, state.command, state.goal,
+            state.radius, state.active, state.stopped, state.segment, state.segment_mask,
+            state.disc_position, state.disc_radius, state.disc_mask, kappa=self.kappa,
+            safety_margin=params.safety_margin, sensing_range=params.sensing_range,
+            desired_speed=params.desired_speed, goal_tolerance=params.goal_tolerance,
+            disc_horizon=params.disc_horizon, segment_horizon=params.segment_horizon,
+            inverse_time_offset=params.inverse_time_offset,
+        )
+
+    def reset(self, key: Array, params: EnvParams) -> tuple[Observation, EnvState]:
+        """Draw a layout from the scenario and return ``(observation, state)``."""
+        layout = self.scenario(key)
+        n = layout.start.shape[0]
+        state = EnvState(
+            position=layout.start,
+            heading=geo.wrap_angle(layout.heading),
+            velocity=jnp.zeros((n, 2)),
+            command=jnp.zeros((n, 2)),
+            goal=layout.goal,
+            radius=layout.radius,
+            active=layout.active,
+            arrived=jnp.zeros(n, bool),
+            collided=jnp.zeros(n, bool),
+            segment=layout.segment,
+            segment_mask=layout.segment_mask,
+            disc_position=layout.disc_position,
+            disc_radius=layout.disc_radius,
+            disc_mask=layout.disc_mask,
+            step=jnp.zeros((), jnp.int32),
+        )
+        return self.observe(state, params), state
+
+    def step_env(
+        self, key: Array, state: EnvState, action: Array, params: EnvParams
+    ) -> tuple[Observation, EnvState, Array, Array, Array, dict[str, Array]]:
+        """One control period without auto-reset.
+
+        Args:
+          key: unused (the dynamics are deterministic); kept for the gymnax signature.
+          state: :class:`EnvState`.
+          action: ``(N, 2)`` velocity increments (the policy's output, nominally in
+            ``[-1, 1]``); ignored for robots that are not moving.
+          params: :class:`EnvParams`.
+
+        Returns:
+          ``(obs, state, reward (N,), terminated (N,), truncated (N,), info)``. ``info``
+          holds ``(N,)`` ``arrived``/``collided`` (whole episode so far),
+          ``arrived_now``/``collided_now`` (this step), ``acting`` (the robots whose
+          reward is a learning sample) and scalars ``episode_done``,
+          ``episode_success`` and ``episode_length``.
+        """
+        del key
+        acting = state.moving
+        v_des = desired_velocity(
+            state.position, state.goal, ~acting, params.desired_speed, params.goal_tolerance
+        )
+        command = kin.command_velocity(
+            state.velocity, action, params.action_scale, params.max_velocity_component,
+            params.max_speed,
+        )
+        command = jnp.where(acting[:, None], command, 0.0)
+
+        # The reward judges the command against the cones of the pre-step state.
+        terms = neighbour_terms(
+            state.position, state.velocity, command, state.radius, state.active,
+            state.stopped, state.segment, state.segment_mask, state.disc_position,
+            state.disc_radius, state.disc_mask, safety_margin=params.safety_margin,
+            sensing_range=params.sensing_range, disc_horizon=params.disc_horizon,
+            segment_horizon=params.segment_horizon,
+            inverse_time_offset=params.inverse_time_offset,
+        )
+        min_collision_time = jnp.min(terms.collision_time, axis=1, initial=jnp.inf)
+
+        linear, angular = kin.omni_to_unicycle(
+            command, state.heading, params.turn_time_constant, params.max_angular_speed,
+            params.heading_deadband, params.stop_speed,
+        )
+        new_position, new_heading = kin.integrate_unicycle(
+            state.position, state.heading, linear, angular, params.dt, params.arc_threshold
+        )
+        position = jnp.where(acting[:, None], new_position, state.position)
+        heading = jnp.where(acting, new_heading, state.heading)
+        velocity = jnp.where(acting[:, None], kin.heading_velocity(linear, heading), 0.0)
+        moved = state.replace(
+            position=position, heading=heading, velocity=velocity, command=command,
+            step=state.step + 1,
+        )
+
+        collided_now = acting & collision_flags(moved, params.collision_margin)
+        reached = geo.norm(moved.goal - moved.position) <= params.goal_tolerance
+        arrived_now = acting & reached & ~collided_now
+        new_state = moved.replace(
+            arrived=state.arrived | arrived_now, collided=state.collided | collided_now
+        )
+        reward = rvo_reward(command, v_des, min_collision_time, arrived_now, collided_now,
+                            params.reward)
+        reward = jnp.where(acting, reward, 0.0)
+
+        still_moving = new_state.moving
+        episode_done = (
+            ~jnp.any(still_moving)
+            | (params.reset_on_collision & jnp.any(collided_now))
+            | (new_state.step >= params.max_steps)
+        )
+        terminated = arrived_now | collided_now
+        truncated = still_moving & episode_done
+        success = jnp.all(new_state.arrived | ~new_state.active) & ~jnp.any(new_state.collided)
+        info = {
+            "arrived": new_state.arrived,
+            "collided": new_state.collided,
+            "arrived_now": arrived_now,
+            "collided_now": collided_now,
+            "acting": acting,
+            "episode_done": episode_done,
+            "episode_success": episode_done & success,
+            "episode_length": new_state.step,
+        }
+        return self.observe(new_state, params), new_state, reward, terminated, truncated, info
+
+    def step(
+        self, key: Array, state: EnvState, action: Array, params: EnvParams
+    ) -> tuple[Observation, EnvState, Array, Array, Array, dict[str, Array]]:
+        """:meth:`step_env`, then reset if the episode ended (auto-reset).
+
+        ``info["final_observation"]`` is the observation before the reset, for
+        bootstrapping truncated robots; the returned observation and state are the new
+        episode's when ``info["episode_done"]``.
+        """
+        key_step, key_reset = jax.random.split(key)
+        obs, new_state, reward, terminated, truncated, info = self.step_env(
+            key_step, state, action, params
+        )
+        reset_obs, reset_state = self.reset(key_reset, params)
+        done = info["episode_done"]
+        next_state = jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_state, new_state)
+        next_obs = jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_obs, obs)
+        info = {**info, "final_observation": obs}
+        return next_obs, next_state, reward, terminated, truncated, info

@@ -1,0 +1,236 @@
+"""RVO/VO observation of every robot (SPEC section 3), as pure functions of plain arrays.
+
+For each ego robot ``i`` and each candidate neighbour (other robots, static discs, line
+segments) this module computes the 8-vector ``[apex_x, apex_y, l_x, l_y, r_x, r_y, d, r_e]``
+and the expected collision time of the ego's commanded velocity, then keeps the
+``kappa`` most dangerous candidates in the paper's order. Shapes use ``N`` robot slots,
+``S`` segments, ``M`` static discs, ``C = N + M + S`` candidates and ``K = kappa`` slots;
+no function here has a batch axis over environments (``jax.vmap`` adds it).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from rvojax import geometry as geo
+
+Array = jax.Array
+
+PROPRIO_DIM = 6
+NEIGHBOUR_DIM = 8
+
+
+@struct.dataclass
+class Observation:
+    """Per-robot observation.
+
+    Attributes:
+      proprio: ``(..., N, 6)`` world-frame ``[v_x, v_y, v_des_x, v_des_y, theta, R_c]``.
+      neighbours: ``(..., N, K, 8)`` per-neighbour ``[apex, left ray, right ray, d, r_e]``,
+        ordered by ascending danger so the most dangerous neighbour is last; unused
+        slots are zero and come first.
+      neighbour_mask: ``(..., N, K)`` bool, which neighbour slots hold a real neighbour.
+    """
+
+    proprio: Array
+    neighbours: Array
+    neighbour_mask: Array
+
+
+@struct.dataclass
+class NeighbourTerms:
+    """Everything the observation and the reward need about each (ego, candidate) pair.
+
+    Attributes:
+      features: ``(N, C, 8)`` the per-neighbour vector (zeros where invalid).
+      collision_time: ``(N, C)`` expected collision time of the ego's command (s); ``inf``
+        when the command is outside the cone, beyond the horizon, or the pair is invalid.
+      distance: ``(N, C)`` the ``d`` entry (m).
+      valid: ``(N, C)`` bool, candidate in sensing range (and real).
+    """
+
+    features: Array
+    collision_time: Array
+    distance: Array
+    valid: Array
+
+
+def desired_velocity(
+    position: Array, goal: Array, stopped: Array, desired_speed: float | Array,
+    goal_tolerance: float | Array,
+) -> Array:
+    """``v_des = speed * unit(goal - p)``, zero within ``goal_tolerance`` or when stopped.
+
+    Shapes: ``(N, 2), (N, 2), (N,) -> (N, 2)``.
+    """
+    to_goal = goal - position
+    far = (geo.norm(to_goal) > goal_tolerance) & ~stopped
+    return jnp.where(far[:, None], desired_speed * geo.safe_unit(to_goal), 0.0)
+
+
+def _disc_terms(
+    ego_position: Array, ego_velocity: Array, ego_command: Array, ego_radius: Array,
+    other_position: Array, other_velocity: Array, other_radius: Array, other_static: Array,
+    valid: Array, horizon: float | Array,
+) -> tuple[Array, Array, Array, Array, Array]:
+    """Cone, distance and collision time for every (ego, disc) pair: ``(N, M, ...)``."""
+    relative = other_position[None, :, :] - ego_position[:, None, :]
+    combined = ego_radius[:, None] + other_radius[None, :]
+    left, right = geo.disc_cone(relative, combined)
+    static = other_static[None, :, None]
+    ego_v = ego_velocity[:, None, :]
+    other_v = other_velocity[None, :, :]
+    command = ego_command[:, None, :]
+    # RVO apex (v_i + v_j)/2 for moving neighbours, VO apex v_j for static ones.
+    apex = jnp.where(static, other_v, 0.5 * (ego_v + other_v))
+    relative_velocity = jnp.where(static, command - other_v, 2.0 * command - ego_v - other_v)
+    inside = geo.in_cone(command, apex, left, right)
+    time = geo.disc_collision_time(-relative, relative_velocity, combined)
+    time = jnp.where(valid & inside & (time < horizon), time, jnp.inf)
+    distance = geo.norm(relative) - other_radius[None, :]
+    return apex, left, right, distance, time
+
+
+def _segment_terms(
+    ego_position: Array, ego_command: Array, ego_radius: Array, segment: Array,
+    segment_mask: Array, sensing_range: float | Array, horizon: float | Array,
+) -> tuple[Array, Array, Array, Array, Array, Array]:
+    """VO of every (ego, segment) pair after clipping to the sensing disc: ``(N, S, ...)``."""
+    p = ego_position[:, None, :]
+    start, end, nonempty = geo.clip_segment_to_disc(
+        segment[None, :, 0, :], segment[None, :, 1, :], p, sensing_range
+    )
+    valid = nonempty & segment_mask[None, :]
+    radius = ego_radius[:, None]
+    left, right = geo.segment_cone(p, start, end, radius)
+    command = jnp.broadcast_to(ego_command[:, None, :], left.shape)
+    apex = jnp.zeros_like(left)
+    inside = geo.in_cone(command, apex, left, right)
+    time = geo.segment_collision_time(p, command, start, end, radius)
+    time = jnp.where(valid & inside & (time < horizon), time, jnp.inf)
+    distance = geo.point_segment_distance(p, start, end)
+    return apex, left, right, distance, time, valid
+
+
+def neighbour_terms(
+    position: Array, velocity: Array, command: Array, radius: Array, active: Array,
+    stopped: Array, segment: Array, segment_mask: Array, disc_position: Array,
+    disc_radius: Array, disc_mask: Array, *, safety_margin: float | Array,
+    sensing_range: float | Array, disc_horizon: float | Array, segment_horizon: float | Array,
+    inverse_time_offset: float | Array,
+) -> NeighbourTerms:
+    """RVO/VO terms of every robot against every candidate (robots, discs, segments).
+
+    Args:
+      position, velocity, command: ``(N, 2)`` robot positions (m), actual velocities and
+        commanded velocities (m/s).
+      radius: ``(N,)`` body radii (m); the ego uses ``R_c = radius + safety_margin``,
+        neighbours are sensed with their body radius.
+      active: ``(N,)`` bool robot slots in use.
+      stopped: ``(N,)`` bool robots that no longer move (arrived or collided): they are
+        seen as static obstacles (VO apex).
+      segment, segment_mask: ``(S, 2, 2)`` line obstacles and their mask.
+      disc_position, disc_radius, disc_mask: ``(M, 2)``, ``(M,)``, ``(M,)`` static discs.
+      sensing_range: robots and discs count when their centre is within this range;
+        segments are clipped to the sensing disc (m).
+      disc_horizon, segment_horizon: collision times at or beyond these count as none (s).
+      inverse_time_offset: the 0.2 in ``r_e = 1 / (t_e + 0.2)`` (s).
+
+    Returns:
+      :class:`NeighbourTerms` over ``C = N + M + S`` candidates.
+    """
+    n = position.shape[0]
+    ego_radius = radius + safety_margin
+    gap = geo.norm(position[None, :, :] - position[:, None, :])
+    robot_valid = (
+        active[:, None] & active[None, :] & ~jnp.eye(n, dtype=bool) & (gap <= sensing_range)
+    )
+    robots = _disc_terms(
+        position, velocity, command, ego_radius, position, velocity, radius, stopped,
+        robot_valid, disc_horizon,
+    )
+    disc_gap = geo.norm(disc_position[None, :, :] - position[:, None, :])
+    disc_valid = active[:, None] & disc_mask[None, :] & (disc_gap <= sensing_range)
+    discs = _disc_terms(
+        position, velocity, command, ego_radius, disc_position, jnp.zeros_like(disc_position),
+        disc_radius, jnp.ones_like(disc_mask), disc_valid, disc_horizon,
+    )
+    *segments, segment_valid = _segment_terms(
+        position, command, ego_radius, segment, segment_mask, sensing_range, segment_horizon
+    )
+    segment_valid = segment_valid & active[:, None]
+
+    def cat(index: int) -> Array:
+        return jnp.concatenate([robots[index], discs[index], segments[index]], axis=1)
+
+    apex, left, right, distance, time = (cat(i) for i in range(5))
+    valid = jnp.concatenate([robot_valid, disc_valid, segment_valid], axis=1)
+    time = jnp.where(valid, time, jnp.inf)
+    inverse_time = geo.inverse_collision_time(time, inverse_time_offset)
+    features = jnp.concatenate(
+        [apex, left, right, distance[..., None], inverse_time[..., None]], axis=-1
+    )
+    features = jnp.where(valid[..., None], features, 0.0)
+    return NeighbourTerms(
+        features=features, collision_time=time, distance=distance, valid=valid
+    )
+
+
+def select_neighbours(terms: NeighbourTerms, kappa: int) -> tuple[Array, Array]:
+    """Keep the ``kappa`` most dangerous valid candidates in the paper's order.
+
+    Candidates are sorted by ascending ``r_e``, ties by descending ``d`` (then by index,
+    for determinism), and the last ``kappa`` are kept, so the most dangerous neighbour is
+    in the last slot. Selection ranks each candidate with all-pairs comparisons and
+    scatters with a one-hot contraction: no sort, which is slow on CPU for tiny arrays.
+
+    Returns:
+      ``neighbours (N, K, 8)`` and ``mask (N, K)``; unused slots are zero and come first.
+    """
+    danger = jnp.where(terms.valid, terms.features[..., 7], -1.0)
+    nearness = jnp.where(terms.valid, -terms.distance, -jnp.inf)
+    c = danger.shape[-1]
+    index = jnp.arange(c)
+    # more_dangerous[n, j, k]: candidate k ranks strictly above candidate j.
+    d_j, d_k = danger[:, :, None], danger[:, None, :]
+    n_j, n_k = nearness[:, :, None], nearness[:, None, :]
+    more_dangerous = (d_k > d_j) | (
+        (d_k == d_j) & ((n_k > n_j) | ((n_k == n_j) & (index[None, :] < index[:, None])))
+    )
+    rank = jnp.sum(more_dangerous, axis=-1)  # (N, C), 0 = most dangerous
+    slot = kappa - 1 - rank
+    # Ranks are a permutation, so each slot has at most one source; slots beyond the
+    # candidate count (C < kappa) have none.
+    one_hot = slot[:, :, None] == jnp.arange(kappa)  # (N, C, K)
+    source = jnp.argmax(one_hot, axis=1)  # (N, K)
+    mask = jnp.any(one_hot, axis=1) & jnp.take_along_axis(terms.valid, source, axis=1)
+    neighbours = jnp.take_along_axis(terms.features, source[:, :, None], axis=1)
+    return jnp.where(mask[..., None], neighbours, 0.0), mask
+
+
+def build_observation(
+    position: Array, heading: Array, velocity: Array, command: Array, goal: Array,
+    radius: Array, active: Array, stopped: Array, segment: Array, segment_mask: Array,
+    disc_position: Array, disc_radius: Array, disc_mask: Array, *, kappa: int,
+    safety_margin: float | Array, sensing_range: float | Array, desired_speed: float | Array,
+    goal_tolerance: float | Array, disc_horizon: float | Array, segment_horizon: float | Array,
+    inverse_time_offset: float | Array,
+) -> Observation:
+    """The full observation of every robot slot from plain arrays (see
+    :func:`neighbour_terms` for the arguments). ``command`` is the velocity commanded at
+    the step that led here (zero after a reset). Inactive slots get zero observations."""
+    terms = neighbour_terms(
+        position, velocity, command, radius, active, stopped, segment, segment_mask,
+        disc_position, disc_radius, disc_mask, safety_margin=safety_margin,
+        sensing_range=sensing_range, disc_horizon=disc_horizon,
+        segment_horizon=segment_horizon, inverse_time_offset=inverse_time_offset,
+    )
+    neighbours, mask = select_neighbours(terms, kappa)
+    v_des = desired_velocity(position, goal, stopped, desired_speed, goal_tolerance)
+    proprio = jnp.concatenate(
+        [velocity, v_des, heading[:, None], (radius + safety_margin)[:, None]], axis=-1
+    )
+    proprio = jnp.where(active[:, None], proprio, 0.0)
+    return Observation(proprio=proprio, neighbours=neighbours, neighbour_mask=mask)

@@ -1,0 +1,584 @@
+"""Scenario generators: pure functions from a PRNG key to a :class:`Layout`.
+
+A scenario is a small frozen object (jumanji-style generator) holding every constant of
+the layout; the environment calls it on each reset. All shapes are static: a scenario
+has ``num_slots`` robot slots (``num_robots`` of them active), ``num_segments`` line
+obstacles and ``num_discs`` static disc obstacles, each with a validity mask, so one
+compiled program serves every draw. Infeasible settings raise
+:class:`~rvojax.validation.ConfigError` when the scenario is constructed.
+
+Coordinates are metres in the world frame, headings radians in ``(-pi, pi]``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import Protocol
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from rvojax.validation import ConfigError, check_range
+
+Array = jax.Array
+
+# Inactive robot slots are parked far outside any arena, 10 m apart, so even code that
+# forgot the active mask would see no interaction with them.
+_PARK_ORIGIN = 1.0e4
+_PARK_SPACING = 10.0
+
+
+@struct.dataclass
+class Layout:
+    """Initial configuration of one episode.
+
+    Attributes:
+      start: ``(N, 2)`` start positions (m).
+      goal: ``(N, 2)`` goal positions (m).
+      heading: ``(N,)`` initial headings (rad).
+      radius: ``(N,)`` body radii (m).
+      active: ``(N,)`` bool, which robot slots take part.
+      segment: ``(S, 2, 2)`` static line obstacles ``[[x0, y0], [x1, y1]]`` (m).
+      segment_mask: ``(S,)`` bool.
+      disc_position: ``(M, 2)`` centres of static disc obstacles (m).
+      disc_radius: ``(M,)`` radii of static disc obstacles (m).
+      disc_mask: ``(M,)`` bool.
+    """
+
+    start: Array
+    goal: Array
+    heading: Array
+    radius: Array
+    active: Array
+    segment: Array
+    segment_mask: Array
+    disc_position: Array
+    disc_radius: Array
+    disc_mask: Array
+
+    @property
+    def num_slots(self) -> int:
+        return self.start.shape[-2]
+
+    def padded(self, num_slots: int, num_segments: int, num_discs: int) -> Layout:
+        """The same layout with extra inactive robot slots and masked obstacles appended."""
+        extra = num_slots - self.num_slots
+        extra_seg = num_segments - self.segment.shape[-3]
+        extra_disc = num_discs - self.disc_position.shape[-2]
+        if min(extra, extra_seg, extra_disc) < 0:
+            raise ConfigError("Layout.padded: cannot shrink a layout")
+        park = _parking(self.num_slots, num_slots)
+        return Layout(
+            start=jnp.concatenate([self.start, park]),
+            goal=jnp.concatenate([self.goal, park]),
+            heading=jnp.concatenate([self.heading, jnp.zeros(extra)]),
+            radius=jnp.concatenate([self.radius, jnp.full(extra, self.radius[0])]),
+            active=jnp.concatenate([self.active, jnp.zeros(extra, bool)]),
+            segment=jnp.concatenate([self.segment, jnp.zeros((extra_seg, 2, 2))]),
+            segment_mask=jnp.concatenate([self.segment_mask, jnp.zeros(extra_seg, bool)]),
+            disc_position=jnp.concatenate([self.disc_position, jnp.zeros((extra_disc, 2))]),
+            disc_radius=jnp.concatenate([self.disc_radius, jnp.zeros(extra_disc)]),
+            disc_mask=jnp.concatenate([self.disc_mask, jnp.zeros(extra_disc, bool)]),
+        )
+
+
+def _parking(first: int, stop: int) -> Array:
+    index = jnp.arange(first, stop, dtype=jnp.float32)
+    return jnp.stack([_PARK_ORIGIN + _PARK_SPACING * index, jnp.full_like(index, _PARK_ORIGIN)], -1)
+
+
+def make_layout(
+    start: Array,
+    goal: Array,
+    heading: Array,
+    radius: float | Array,
+    num_slots: int,
+    segment: Array | None = None,
+    disc_position: Array | None = None,
+    disc_radius: Array | None = None,
+) -> Layout:
+    """Assemble a :class:`Layout` of ``num_slots`` slots from the active robots' arrays."""
+    n = start.shape[0]
+    segment = jnp.zeros((0, 2, 2)) if segment is None else jnp.asarray(segment, jnp.float32)
+    disc_position = (
+        jnp.zeros((0, 2)) if disc_position is None else jnp.asarray(disc_position, jnp.float32)
+    )
+    disc_radius = (
+        jnp.zeros((0,)) if disc_radius is None else jnp.asarray(disc_radius, jnp.float32)
+    )
+    layout = Layout(
+        start=jnp.asarray(start, jnp.float32),
+        goal=jnp.asarray(goal, jnp.float32),
+        heading=jnp.asarray(heading, jnp.float32),
+        radius=jnp.broadcast_to(jnp.asarray(radius, jnp.float32), (n,)),
+        active=jnp.ones(n, bool),
+        segment=segment,
+        segment_mask=jnp.ones(segment.shape[0], bool),
+        disc_position=disc_position,
+        disc_radius=disc_radius,
+        disc_mask=jnp.ones(disc_position.shape[0], bool),
+    )
+    return layout.padded(num_slots, segment.shape[0], disc_position.shape[0])
+
+
+class Scenario(Protocol):
+    """What the environment needs from a scenario generator."""
+
+    @property
+    def num_slots(self) -> int: ...
+
+    @property
+    def num_segments(self) -> int: ...
+
+    @property
+    def num_discs(self) -> int: ...
+
+    def __call__(self, key: Array) -> Layout: ...
+
+
+def _random_headings(key: Array, n: int) -> Array:
+    return jax.random.uniform(key, (n,), minval=-jnp.pi, maxval=jnp.pi)
+
+
+def _check_slots(owner: str, num_robots: int, num_slots: int | None) -> None:
+    check_range(owner, "num_robots", num_robots, 1, integer=True)
+    if num_slots is not None and num_slots < num_robots:
+        raise ConfigError(
+            f"{owner}.slots = {num_slots} must be >= num_robots = {num_robots}"
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class CircleScenario:
+    """Robots evenly spaced on a circle, each heading for the antipodal point.
+
+    Attributes:
+      num_robots: active robots.
+      radius: circle radius (m); the paper's 9 m x 9 m arena has radius 4.
+      body_radius: robot body radius (m).
+      random_rotation: rotate the whole ring by a uniform random angle at each reset
+        (the authors never re-randomise starts; rvojax training turns this on).
+      position_jitter: uniform start and goal noise per axis (m), for training diversity.
+      slots: robot slots (>= num_robots; default num_robots).
+    """
+
+    num_robots: int = 10
+    radius: float = 4.0
+    body_radius: float = 0.2
+    random_rotation: bool = False
+    position_jitter: float = 0.0
+    slots: int | None = None
+
+    def __post_init__(self) -> None:
+        owner = "CircleScenario"
+        _check_slots(owner, self.num_robots, self.slots)
+        check_range(owner, "radius", self.radius, 0.0, low_open=True)
+        check_range(owner, "body_radius", self.body_radius, 0.0, low_open=True)
+        check_range(owner, "position_jitter", self.position_jitter, 0.0)
+        if self.num_robots > 1:
+            gap = 2.0 * self.radius * math.sin(math.pi / self.num_robots)
+            worst = gap - 2.0 * math.sqrt(2.0) * self.position_jitter
+            if worst <= 2.0 * self.body_radius:
+                raise ConfigError(
+                    f"CircleScenario: {self.num_robots} robots of radius {self.body_radius} m "
+                    f"overlap on a circle of radius {self.radius} m (neighbour gap {gap:.3f} m, "
+                    f"{worst:.3f} m after jitter; need > {2 * self.body_radius} m). "
+                    "Use a larger radius, fewer robots or less jitter."
+                )
+
+    @property
+    def num_slots(self) -> int:
+        return self.slots or self.num_robots
+
+    @property
+    def num_segments(self) -> int:
+        return 0
+
+    @property
+    def num_discs(self) -> int:
+        return 0
+
+    def __call__(self, key: Array) -> Layout:
+        k_rot, k_head, k_jit = jax.random.split(key, 3)
+        n = self.num_robots
+        offset = jax.random.uniform(k_rot, (), maxval=2 * jnp.pi) if self.random_rotation else 0.0
+        angle = offset + 2.0 * jnp.pi * jnp.arange(n) / n
+        start = self.radius * jnp.stack([jnp.cos(angle), jnp.sin(angle)], -1)
+        goal = -start
+        if self.position_jitter > 0:
+            noise = jax.random.uniform(
+                k_jit, (2, n, 2), minval=-self.position_jitter, maxval=self.position_jitter
+            )
+            start, goal = start + noise[0], goal + noise[1]
+        return make_layout(start, goal, _random_headings(k_head, n), self.body_radius, self.num_slots)
+
+
+def _lattice_capacity(size: float, min_distance: float) -> int:
+    per_side = int(math.floor(size / min_distance + 1e-9)) + 1
+    return per_side * per_side
+
+
+@dataclasses.dataclass(frozen=True)
+class RandomScenario:
+    """Starts and goals uniform in a square, every pair of the ``2N`` points at least
+    ``min_distance`` apart, drawn anew at each reset.
+
+    Points are placed one at a time by rejection sampling with a fixed budget of
+    ``candidates`` uniform draws per point on average. In the rare case that the budget
+    runs out (never seen in 1024 draws of 20 robots with the defaults), the whole draw
+    falls back to a jittered lattice that satisfies the spacing by construction, so the
+    constraint always holds.
+
+    Attributes:
+      num_robots: active robots.
+      size: side of the square (m), centred on the origin.
+      min_distance: minimum distance between any two of the 2N start/goal points (m).
+      body_radius: robot body radius (m).
+      candidates: uniform draws per point in the rejection stream.
+      slots: robot slots (>= num_robots).
+    """
+
+    num_robots: int = 10
+    size: float = 10.0
+    min_distance: float = 1.0
+    body_radius: float = 0.2
+    candidates: int = 6
+    slots: int | None = None
+
+    def __post_init__(self) -> None:
+        owner = "RandomScenario"
+        _check_slots(owner, self.num_robots, self.slots)
+        check_range(owner, "size", self.size, 0.0, low_open=True)
+        check_range(owner, "body_radius", self.body_radius, 0.0, low_open=True)
+        check_range(owner, "candidates", self.candidates, 1, 4096, integer=True)
+        check_range(owner, "min_distance", self.min_distance, 2.0 * self.body_radius, low_open=True)
+        capacity = _lattice_capacity(self.size, self.min_distance)
+        if 2 * self.num_robots > capacity:
+            raise ConfigError(
+                f"RandomScenario: {2 * self.num_robots} start/goal points at least "
+                f"{self.min_distance} m apart cannot be guaranteed in a {self.size} m square "
+                f"(at most {capacity} on the spacing lattice, i.e. num_robots <= {capacity // 2}). "
+                "Use a larger size, a smaller min_distance or fewer robots."
+            )
+
+    @property
+    def num_slots(self) -> int:
+        return self.slots or self.num_robots
+
+    @property
+    def num_segments(self) -> int:
+        return 0
+
+    @property
+    def num_discs(self) -> int:
+        return 0
+
+    def sample_points(self, key: Array) -> Array:
+        """``(2N, 2)`` points in the square, pairwise at least ``min_distance`` apart.
+
+        Random sequential addition over a stream of ``candidates * 2N`` uniform draws:
+        each draw is kept iff it keeps the spacing to the points kept before it, which is
+        exactly per-point rejection sampling with a bounded number of tries.
+        """
+        count = 2 * self.num_robots
+        half = 0.5 * self.size
+        min_sq = self.min_distance**2
+        k_stream, k_fallback = jax.random.split(key)
+        stream = jax.random.uniform(
+            k_stream, (self.candidates * count, 2), minval=-half, maxval=half
+        )
+        slot = jnp.arange(count)
+
+        def offer(m, carry):
+            points, kept = carry
+            candidate = stream[m]
+            gap_sq = jnp.sum((points - candidate) ** 2, -1)
+            ok = jnp.all((gap_sq >= min_sq) | (slot >= kept)) & (kept < count)
+            points = jnp.where(ok & (slot == kept)[:, None], candidate, points)
+            return points, kept + ok.astype(kept.dtype)
+
+        points, kept = jax.lax.fori_loop(
+            0, stream.shape[0], offer, (jnp.zeros((count, 2)), jnp.zeros((), jnp.int32))
+        )
+        return jnp.where(kept == count, points, self._lattice_points(k_fallback))
+
+    def _lattice_points(self, key: Array) -> Array:
+        per_side = int(math.floor(self.size / self.min_distance + 1e-9)) + 1
+        spacing = self.size / max(per_side - 1, 1)
+        k_perm, k_jit = jax.random.split(key)
+        cells = jax.random.permutation(k_perm, per_side * per_side)[: 2 * self.num_robots]
+        grid = jnp.stack([cells % per_side, cells // per_side], -1).astype(jnp.float32)
+        points = -0.5 * self.size + spacing * grid
+        slack = 0.5 * max(spacing - self.min_distance, 0.0)
+        points = points + jax.random.uniform(k_jit, points.shape, minval=-slack, maxval=slack)
+        return jnp.clip(points, -0.5 * self.size, 0.5 * self.size)
+
+    def __call__(self, key: Array) -> Layout:
+        k_points, k_head = jax.random.split(key)
+        points = self.sample_points(k_points)
+        n = self.num_robots
+        return make_layout(
+            points[:n], points[n:], _random_headings(k_head, n), self.body_radius, self.num_slots
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class CorridorScenario:
+    """Two facing groups in a corridor between two walls, each robot heading for the
+    mirror image of its start (the groups swap ends).
+
+    The corridor runs along x, walls at ``y = +-width/2`` from ``x = -length/2`` to
+    ``length/2``. Each group stands in ranks across the corridor, ``spacing`` apart, the
+    first rank at ``|x| = row_offset``; the left group (``ceil(N/2)`` robots) faces +x and
+    the right group faces -x.
+
+    Attributes:
+      num_robots: active robots.
+      length: wall length (m).
+      width: distance between the walls (m).
+      row_offset: ``|x|`` of each group's front rank (m).
+      spacing: distance between robots in a rank and between ranks (m).
+      wall_clearance: minimum distance from a start to a wall (m).
+      body_radius: robot body radius (m).
+      slots: robot slots (>= num_robots).
+    """
+
+    num_robots: int = 8
+    length: float = 12.0
+    width: float = 4.0
+    row_offset: float = 3.5
+    spacing: float = 1.0
+    wall_clearance: float = 0.5
+    body_radius: float = 0.2
+    slots: int | None = None
+
+    def __post_init__(self) -> None:
+        owner = "CorridorScenario"
+        _check_slots(owner, self.num_robots, self.slots)
+        for name in ("length", "width", "row_offset", "spacing", "body_radius", "wall_clearance"):
+            check_range(owner, name, getattr(self, name), 0.0, low_open=True)
+        if self.spacing <= 2 * self.body_radius:
+            raise ConfigError(
+                f"CorridorScenario.spacing = {self.spacing} must exceed twice body_radius "
+                f"({2 * self.body_radius})"
+            )
+        if self.wall_clearance <= self.body_radius:
+            raise ConfigError(
+                f"CorridorScenario.wall_clearance = {self.wall_clearance} must exceed "
+                f"body_radius ({self.body_radius})"
+            )
+        if self.per_rank < 1:
+            raise ConfigError(
+                f"CorridorScenario: width {self.width} m leaves no room for a robot with "
+                f"wall_clearance {self.wall_clearance} m"
+            )
+        ranks = math.ceil(math.ceil(self.num_robots / 2) / self.per_rank)
+        depth = self.row_offset + (ranks - 1) * self.spacing
+        if depth + self.wall_clearance > 0.5 * self.length:
+            raise ConfigError(
+                f"CorridorScenario: {self.num_robots} robots need {ranks} ranks reaching "
+                f"|x| = {depth:.2f} m, beyond the walls (length/2 - wall_clearance = "
+                f"{0.5 * self.length - self.wall_clearance:.2f} m). Use longer walls, a wider "
+                "corridor or fewer robots."
+            )
+
+    @property
+    def per_rank(self) -> int:
+        usable = self.width - 2.0 * self.wall_clearance
+        return int(math.floor(usable / self.spacing + 1e-9)) + 1 if usable >= 0 else 0
+
+    @property
+    def num_slots(self) -> int:
+        return self.slots or self.num_robots
+
+    @property
+    def num_segments(self) -> int:
+        return 2
+
+    @property
+    def num_discs(self) -> int:
+        return 0
+
+    def _group(self, count: int, direction: float) -> np.ndarray:
+        points = []
+        for index in range(count):
+            rank, slot = divmod(index, self.per_rank)
+            in_rank = min(self.per_rank, count - rank * self.per_rank)
+            y = (slot - 0.5 * (in_rank - 1)) * self.spacing
+            x = direction * (self.row_offset + rank * self.spacing)
+            points.append((x, y))
+        return np.asarray(points, np.float32).reshape(count, 2)
+
+    def __call__(self, key: Array) -> Layout:
+        del key  # the corridor is deterministic
+        left = self._group(math.ceil(self.num_robots / 2), -1.0)
+        right = self._group(self.num_robots // 2, 1.0)
+        start = np.concatenate([left, right])
+        goal = start * np.array([-1.0, 1.0], np.float32)
+        heading = np.concatenate([np.zeros(len(left)), np.full(len(right), np.pi)])
+        half_l, half_w = 0.5 * self.length, 0.5 * self.width
+        walls = np.array(
+            [[[-half_l, half_w], [half_l, half_w]], [[-half_l, -half_w], [half_l, -half_w]]],
+            np.float32,
+        )
+        return make_layout(
+            jnp.asarray(start), jnp.asarray(goal), jnp.asarray(heading, jnp.float32),
+            self.body_radius, self.num_slots, segment=jnp.asarray(walls),
+        )
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LayoutScenario:
+    """A user-supplied fixed layout (the same every reset, except random headings when
+    ``heading`` is None).
+
+    Args:
+      start: ``(N, 2)`` start positions (m).
+      goal: ``(N, 2)`` goal positions (m).
+      radius: body radius, scalar or ``(N,)`` (m).
+      heading: ``(N,)`` initial headings (rad), or None for uniform random headings.
+      segments: ``(S, 2, 2)`` line obstacles (m), optional.
+      discs: ``(M, 3)`` static discs ``[x, y, radius]`` (m), optional.
+      slots: robot slots (>= N).
+    """
+
+    start: np.ndarray
+    goal: np.ndarray
+    radius: float | np.ndarray = 0.2
+    heading: np.ndarray | None = None
+    segments: np.ndarray | None = None
+    discs: np.ndarray | None = None
+    slots: int | None = None
+
+    def __post_init__(self) -> None:
+        owner = "LayoutScenario"
+        start = np.asarray(self.start, np.float32)
+        goal = np.asarray(self.goal, np.float32)
+        if start.ndim != 2 or start.shape[1] != 2 or start.shape[0] < 1:
+            raise ConfigError(f"{owner}.start must have shape (N, 2), got {start.shape}")
+        if goal.shape != start.shape:
+            raise ConfigError(f"{owner}.goal must have shape {start.shape}, got {goal.shape}")
+        n = start.shape[0]
+        _check_slots(owner, n, self.slots)
+        radius = np.broadcast_to(np.asarray(self.radius, np.float32), (n,)).copy()
+        if np.any(radius <= 0) or not np.all(np.isfinite(radius)):
+            raise ConfigError(f"{owner}.radius must be positive and finite, got {radius}")
+        for name, arr in (("start", start), ("goal", goal)):
+            if not np.all(np.isfinite(arr)):
+                raise ConfigError(f"{owner}.{name} must be finite")
+        gaps = np.linalg.norm(start[:, None] - start[None], axis=-1) + np.eye(n) * 1e9
+        touching = gaps <= radius[:, None] + radius[None, :]
+        if np.any(touching):
+            i, j = np.argwhere(touching)[0]
+            raise ConfigError(f"{owner}: robots {i} and {j} overlap at their starts")
+        heading = None
+        if self.heading is not None:
+            heading = np.asarray(self.heading, np.float32)
+            if heading.shape != (n,):
+                raise ConfigError(f"{owner}.heading must have shape ({n},), got {heading.shape}")
+        segments = np.zeros((0, 2, 2), np.float32)
+        if self.segments is not None:
+            segments = np.asarray(self.segments, np.float32).reshape(-1, 2, 2)
+        discs = np.zeros((0, 3), np.float32)
+        if self.discs is not None:
+            discs = np.asarray(self.discs, np.float32).reshape(-1, 3)
+            if np.any(discs[:, 2] <= 0):
+                raise ConfigError(f"{owner}.discs radii (third column) must be positive")
+        for name, value in (
+            ("start", start), ("goal", goal), ("radius", radius), ("heading", heading),
+            ("segments", segments), ("discs", discs),
+        ):
+            object.__setattr__(self, name, value)
+
+    @property
+    def num_robots(self) -> int:
+        return self.start.shape[0]
+
+    @property
+    def num_slots(self) -> int:
+        return self.slots or self.num_robots
+
+    @property
+    def num_segments(self) -> int:
+        return self.segments.shape[0]
+
+    @property
+    def num_discs(self) -> int:
+        return self.discs.shape[0]
+
+    def __call__(self, key: Array) -> Layout:
+        heading = (
+            _random_headings(key, self.num_robots) if self.heading is None else self.heading
+        )
+        return make_layout(
+            self.start, self.goal, heading, self.radius, self.num_slots,
+            segment=self.segments, disc_position=self.discs[:, :2], disc_radius=self.discs[:, 2],
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class MixtureScenario:
+    """Draw each episode from one of several scenarios with fixed probabilities.
+
+    All members must have the same ``num_slots``; obstacles are padded to the largest
+    member. Every member is generated and one is selected, so the cost is their sum.
+    """
+
+    scenarios: tuple[Scenario, ...]
+    probabilities: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if len(self.scenarios) == 0:
+            raise ConfigError("MixtureScenario.scenarios must not be empty")
+        slots = {s.num_slots for s in self.scenarios}
+        if len(slots) != 1:
+            raise ConfigError(
+                f"MixtureScenario: all scenarios need the same num_slots, got {sorted(slots)}"
+            )
+        if self.probabilities is not None:
+            p = np.asarray(self.probabilities, np.float64)
+            if p.shape != (len(self.scenarios),) or np.any(p < 0) or p.sum() <= 0:
+                raise ConfigError(
+                    "MixtureScenario.probabilities must be non-negative, one per scenario, "
+                    f"with a positive sum; got {self.probabilities}"
+                )
+
+    @property
+    def num_slots(self) -> int:
+        return self.scenarios[0].num_slots
+
+    @property
+    def num_segments(self) -> int:
+        return max(s.num_segments for s in self.scenarios)
+
+    @property
+    def num_discs(self) -> int:
+        return max(s.num_discs for s in self.scenarios)
+
+    def __call__(self, key: Array) -> Layout:
+        k_pick, k_gen = jax.random.split(key)
+        layouts = [
+            s(k).padded(self.num_slots, self.num_segments, self.num_discs)
+            for s, k in zip(self.scenarios, jax.random.split(k_gen, len(self.scenarios)))
+        ]
+        p = None if self.probabilities is None else jnp.asarray(self.probabilities)
+        index = jax.random.choice(k_pick, len(layouts), p=None if p is None else p / p.sum())
+        return jax.tree.map(lambda *xs: jnp.stack(xs)[index], *layouts)
+
+
+SCENARIOS = {"circle": CircleScenario, "random": RandomScenario, "corridor": CorridorScenario}
+
+
+def make_scenario(name: str, num_robots: int, **kwargs) -> Scenario:
+    """Build a named scenario (``circle``, ``random`` or ``corridor``) with ``num_robots``."""
+    if name not in SCENARIOS:
+        raise ConfigError(f"unknown scenario {name!r}; choose one of {sorted(SCENARIOS)}")
+    return SCENARIOS[name](num_robots=num_robots, **kwargs)
+
+
+def scenario_names() -> Sequence[str]:
+    return tuple(SCENARIOS)

@@ -1,0 +1,57 @@
+"""Config validation helpers: clear errors at construction time, outside jit.
+
+Configs are frozen dataclasses whose ``__post_init__`` calls these checks. Flax and JAX
+rebuild pytree dataclasses from traced or array leaves inside transformations; checks
+are skipped for such values, so validation runs exactly once, on the concrete numbers a
+user wrote.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+
+class ConfigError(ValueError):
+    """An invalid configuration value: the message names the field and the allowed range."""
+
+
+def is_concrete_number(value: Any) -> bool:
+    """True for Python and NumPy scalars (values a user typed), False for JAX arrays/tracers."""
+    return isinstance(value, (bool, int, float, np.integer, np.floating, np.bool_))
+
+
+def check_range(
+    owner: str,
+    name: str,
+    value: Any,
+    low: float = -math.inf,
+    high: float = math.inf,
+    *,
+    low_open: bool = False,
+    high_open: bool = False,
+    integer: bool = False,
+) -> None:
+    """Raise :class:`ConfigError` unless ``low <= value <= high`` (open ends if asked).
+
+    Values that are not concrete numbers (JAX arrays, tracers) are not checked.
+    """
+    if not is_concrete_number(value):
+        return
+    if integer and not float(value).is_integer():
+        raise ConfigError(f"{owner}.{name} must be an integer, got {value!r}")
+    v = float(value)
+    ok = math.isfinite(v) or (v == high == math.inf) or (v == low == -math.inf)
+    ok = ok and (v > low if low_open else v >= low) and (v < high if high_open else v <= high)
+    if not ok:
+        lo = "(" if low_open else "["
+        hi = ")" if high_open else "]"
+        raise ConfigError(f"{owner}.{name} = {value!r} is outside the allowed range {lo}{low}, {high}{hi}")
+
+
+def check_choice(owner: str, name: str, value: Any, choices: tuple[Any, ...]) -> None:
+    """Raise :class:`ConfigError` unless ``value`` is one of ``choices``."""
+    if value not in choices:
+        raise ConfigError(f"{owner}.{name} = {value!r} is not one of {choices}")
