@@ -145,7 +145,8 @@ class EnvState:
     Attributes:
       position: ``(N, 2)`` (m).
       heading: ``(N,)`` (rad).
-      velocity: ``(N, 2)`` actual world-frame velocity ``v (cos theta, sin theta)`` (m/s).
+      velocity: ``(N, 2)`` actual world-frame velocity ``v (cos theta, sin theta)`` (m/s);
+        zero from the step a robot arrives or collides.
       command: ``(N, 2)`` velocity commanded at the last step, zero after reset (m/s).
       goal: ``(N, 2)`` (m).
       radius: ``(N,)`` body radii (m).
@@ -300,7 +301,9 @@ class NavigationEnv:
           ``(obs, state, reward (N,), terminated (N,), truncated (N,), info)``. ``info``
           holds ``(N,)`` ``arrived``/``collided`` (whole episode so far),
           ``arrived_now``/``collided_now`` (this step), ``acting`` (the robots whose
-          reward is a learning sample) and scalars ``episode_done``,
+          reward is a learning sample), ``speed`` (each robot's forward speed during this
+          step, m/s; robots that stop this step end it with zero velocity) and scalars
+          ``episode_done``,
           ``episode_success`` and ``episode_length``.
         """
         del key
@@ -343,8 +346,13 @@ class NavigationEnv:
         collided_now = acting & collision_flags(moved, params.collision_margin)
         reached = geo.norm(moved.goal - moved.position) <= params.goal_tolerance
         arrived_now = acting & reached & ~collided_now
+        # A robot that stops this step is a static obstacle from now on: zero velocity, so
+        # its neighbours' next observation and reward see it with a VO apex at 0.
+        stopped_now = arrived_now | collided_now
         new_state = moved.replace(
-            arrived=state.arrived | arrived_now, collided=state.collided | collided_now
+            velocity=jnp.where(stopped_now[:, None], 0.0, moved.velocity),
+            arrived=state.arrived | arrived_now,
+            collided=state.collided | collided_now,
         )
         reward = rvo_reward(command, v_des, min_collision_time, arrived_now, collided_now,
                             params.reward)
@@ -360,6 +368,7 @@ class NavigationEnv:
         truncated = still_moving & episode_done
         success = jnp.all(new_state.arrived | ~new_state.active) & ~jnp.any(new_state.collided)
         info = {
+            "speed": jnp.where(acting, linear, 0.0),
             "arrived": new_state.arrived,
             "collided": new_state.collided,
             "arrived_now": arrived_now,

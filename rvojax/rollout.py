@@ -11,7 +11,6 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from rvojax import geometry as geo
 from rvojax.controller import Controller
 from rvojax.env import EnvParams, EnvState, NavigationEnv
 
@@ -106,7 +105,8 @@ def run_episodes(
             return jnp.where(mask, new, old)
 
         acting = info["acting"] & live[:, None]
-        speed = geo.norm(new_state.velocity)
+        # The speed driven during the step (a robot arriving now ends it at rest).
+        speed = info["speed"]
         arrived_now = info["arrived_now"] & live[:, None]
         carry = _Carry(
             state=jax.tree.map(keep, new_state, carry.state),

@@ -366,6 +366,12 @@ class CorridorScenario:
                 f"CorridorScenario.spacing = {self.spacing} must exceed twice body_radius "
                 f"({2 * self.body_radius})"
             )
+        if self.num_robots > 1 and self.row_offset <= self.body_radius:
+            raise ConfigError(
+                f"CorridorScenario.row_offset = {self.row_offset} must exceed body_radius "
+                f"({self.body_radius}): the two front ranks face each other at x = "
+                f"+-row_offset and would overlap"
+            )
         if self.wall_clearance <= self.body_radius:
             raise ConfigError(
                 f"CorridorScenario.wall_clearance = {self.wall_clearance} must exceed "

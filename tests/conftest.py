@@ -1,0 +1,131 @@
+"""Shared test configuration: a hypothesis profile and a hand-built-scene helper.
+
+The default hypothesis profile keeps the suite fast on a small CPU machine (JAX work
+per example dominates); set ``HYPOTHESIS_PROFILE=thorough`` for a longer fuzzing run.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, settings
+
+from rvojax.env import EnvState
+
+settings.register_profile(
+    "rvojax",
+    max_examples=40,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
+settings.register_profile(
+    "thorough",
+    max_examples=500,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "rvojax"))
+
+
+def build_state(
+    position,
+    goal=None,
+    *,
+    heading=None,
+    velocity=None,
+    command=None,
+    radius=0.2,
+    active=None,
+    arrived=None,
+    collided=None,
+    segments=None,
+    discs=None,
+    step=0,
+    slots=None,
+    num_segments=None,
+    num_discs=None,
+) -> EnvState:
+    """An :class:`EnvState` from plain lists: ``segments (S, 2, 2)``, ``discs (M, 3)``
+    rows ``[x, y, r]``. Unset fields are zero / False; the goal defaults far away.
+
+    ``slots``, ``num_segments`` and ``num_discs`` pad the state with inactive robots
+    (parked far apart, far away) and masked obstacles, so scenes of different sizes share
+    one compiled program."""
+    position = np.asarray(position, np.float32).reshape(-1, 2)
+    n = position.shape[0]
+    if slots is not None and slots > n:
+        state = build_state(
+            position,
+            goal,
+            heading=heading,
+            velocity=velocity,
+            command=command,
+            radius=radius,
+            active=active,
+            arrived=arrived,
+            collided=collided,
+            segments=segments,
+            discs=discs,
+            step=step,
+            num_segments=num_segments,
+            num_discs=num_discs,
+        )
+        extra = slots - n
+        park = 1e4 + 10.0 * np.stack([np.arange(extra), np.zeros(extra)], -1)
+        pad = lambda x, fill: jnp.concatenate([x, jnp.asarray(fill, x.dtype)])
+        return state.replace(
+            position=pad(state.position, park),
+            goal=pad(state.goal, park),
+            heading=pad(state.heading, np.zeros(extra)),
+            velocity=pad(state.velocity, np.zeros((extra, 2))),
+            command=pad(state.command, np.zeros((extra, 2))),
+            radius=pad(state.radius, np.full(extra, 0.2)),
+            active=pad(state.active, np.zeros(extra, bool)),
+            arrived=pad(state.arrived, np.zeros(extra, bool)),
+            collided=pad(state.collided, np.zeros(extra, bool)),
+        )
+    f32 = lambda x, shape: np.broadcast_to(np.asarray(x, np.float32), shape).copy()
+    b = lambda x: np.zeros(n, bool) if x is None else np.asarray(x, bool).reshape(n)
+    goal = f32([100.0, 100.0] if goal is None else goal, (n, 2))
+    segments = np.zeros((0, 2, 2), np.float32) if segments is None else segments
+    segments = np.asarray(segments, np.float32).reshape(-1, 2, 2)
+    discs = np.zeros((0, 3), np.float32) if discs is None else discs
+    discs = np.asarray(discs, np.float32).reshape(-1, 3)
+    seg_mask = np.ones(len(segments), bool)
+    disc_mask = np.ones(len(discs), bool)
+    if num_segments is not None and num_segments > len(segments):
+        extra = num_segments - len(segments)
+        segments = np.concatenate([segments, np.zeros((extra, 2, 2), np.float32)])
+        seg_mask = np.concatenate([seg_mask, np.zeros(extra, bool)])
+    if num_discs is not None and num_discs > len(discs):
+        extra = num_discs - len(discs)
+        discs = np.concatenate([discs, np.zeros((extra, 3), np.float32)])
+        disc_mask = np.concatenate([disc_mask, np.zeros(extra, bool)])
+    return EnvState(
+        position=jnp.asarray(position),
+        heading=jnp.asarray(f32(0.0 if heading is None else heading, (n,))),
+        velocity=jnp.asarray(f32(0.0 if velocity is None else velocity, (n, 2))),
+        command=jnp.asarray(f32(0.0 if command is None else command, (n, 2))),
+        goal=jnp.asarray(goal),
+        radius=jnp.asarray(f32(radius, (n,))),
+        active=jnp.asarray(np.ones(n, bool) if active is None else b(active)),
+        arrived=jnp.asarray(b(arrived)),
+        collided=jnp.asarray(b(collided)),
+        segment=jnp.asarray(segments),
+        segment_mask=jnp.asarray(seg_mask),
+        disc_position=jnp.asarray(discs[:, :2]),
+        disc_radius=jnp.asarray(discs[:, 2]),
+        disc_mask=jnp.asarray(disc_mask),
+        step=jnp.asarray(step, jnp.int32),
+    )
+
+
+@pytest.fixture(scope="session")
+def make_state():
+    """The :func:`build_state` helper (test modules cannot import each other under
+    ``--import-mode=importlib``)."""
+    return build_state

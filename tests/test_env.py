@@ -1,0 +1,543 @@
+"""NavigationEnv: gymnax contract, episode rules (SPEC sections 1-4), auto-reset,
+inactive slots, determinism, batching, fuzzing and parameter validation."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from rvojax import (
+    CircleScenario,
+    ConfigError,
+    CorridorScenario,
+    EnvParams,
+    LayoutScenario,
+    MixtureScenario,
+    NavigationEnv,
+    RandomScenario,
+)
+from rvojax.env import collision_flags
+
+SLOTS, SEGS, DISCS = 4, 2, 1
+FAR_WALLS = [[[50.0, 50.0], [60.0, 50.0]], [[50.0, -50.0], [60.0, -50.0]]]
+_SCENARIO = LayoutScenario(
+    [[-3.0, -3.0], [3.0, -3.0]],
+    [[3.0, 3.0], [-3.0, 3.0]],
+    heading=[0.0, 0.0],
+    slots=SLOTS,
+    segments=FAR_WALLS,
+    discs=[[80.0, 80.0, 0.5]],
+)
+ENV = NavigationEnv(_SCENARIO)
+TRAIN = EnvParams.train(reset_on_collision=False)
+EVAL = EnvParams.evaluation(reset_on_collision=False)
+KEY = jax.random.key(0)
+
+_reset = jax.jit(ENV.reset)
+_step_env = jax.jit(ENV.step_env)
+_step = jax.jit(ENV.step)
+
+
+@pytest.fixture(scope="module")
+def scene(make_state):
+    def build(position, **kwargs):
+        return make_state(position, slots=SLOTS, num_segments=SEGS, num_discs=DISCS, **kwargs)
+
+    return build
+
+
+def act(*rows):
+    a = np.zeros((SLOTS, 2), np.float32)
+    if rows:
+        a[: len(rows)] = rows
+    return jnp.asarray(a)
+
+
+def to_np(tree):
+    return jax.tree.map(np.asarray, tree)
+
+
+def step_env(state, action=None, params=TRAIN):
+    out = _step_env(KEY, state, act() if action is None else action, params)
+    return to_np(out)
+
+
+def assert_trees_equal(a, b):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+# ---------------------------------------------------------------------------------------
+# Contract
+# ---------------------------------------------------------------------------------------
+def test_gymnax_contract():
+    obs, state = _reset(KEY, TRAIN)
+    shapes = ENV.observation_shapes
+    assert obs.proprio.shape == shapes["proprio"] == (SLOTS, 6)
+    assert obs.neighbours.shape == shapes["neighbours"] == (SLOTS, 5, 8)
+    assert obs.neighbour_mask.shape == shapes["neighbour_mask"] == (SLOTS, 5)
+    assert ENV.action_shape == (SLOTS, 2) and ENV.num_agents == ENV.num_slots == SLOTS
+    assert int(state.step) == 0 and not np.asarray(state.velocity).any()
+    np.testing.assert_allclose(state.position[:2], [[-3, -3], [3, -3]])
+    out = _step(jax.random.key(1), state, act([1.0, 0.0]), TRAIN)
+    assert len(out) == 6
+    obs2, state2, reward, terminated, truncated, info = out
+    assert reward.shape == terminated.shape == truncated.shape == (SLOTS,)
+    assert reward.dtype == jnp.float32
+    assert terminated.dtype == truncated.dtype == jnp.bool_
+    assert {
+        "arrived",
+        "collided",
+        "arrived_now",
+        "collided_now",
+        "acting",
+        "episode_done",
+        "episode_success",
+        "episode_length",
+        "final_observation",
+        "speed",
+    } <= set(info)
+    assert int(state2.step) == 1 and isinstance(obs2, type(obs))
+    assert isinstance(ENV.default_params, EnvParams)
+    assert "NavigationEnv" in repr(ENV)
+
+
+def test_reset_observation_by_hand():
+    env = NavigationEnv(
+        LayoutScenario([[0.0, 0.0], [1.0, 0.0]], [[0.0, 3.0], [1.0, -3.0]], heading=[0.5, -2.0])
+    )
+    obs, _ = to_np(jax.jit(env.reset)(KEY, TRAIN))
+    np.testing.assert_allclose(
+        obs.proprio, [[0, 0, 0, 1.5, 0.5, 0.3], [0, 0, 0, -1.5, -2.0, 0.3]], atol=1e-6
+    )
+    alpha = math.pi / 6  # asin(0.5 / 1.0)
+    row = obs.neighbours[0, -1]
+    np.testing.assert_allclose(
+        row,
+        [0, 0, math.cos(alpha), math.sin(alpha), math.cos(alpha), -math.sin(alpha), 0.8, 0.0],
+        atol=1e-6,
+    )
+    np.testing.assert_array_equal(obs.neighbour_mask, [[False] * 4 + [True]] * 2)
+
+
+def test_action_to_motion(scene):
+    """SPEC section 2 through the environment: v_cmd = v + 0.5 a, then eq. 4, then the
+    exact arc; the new velocity is v (cos theta, sin theta)."""
+    state = scene([[0.0, 0.0], [-2.0, 0.0]], heading=[0.0, 0.0])
+    obs, new, *_ = step_env(state, act([2.0, 0.0], [0.0, 2.0]))
+    np.testing.assert_allclose(new.position[0], [0.1, 0.0], atol=1e-6)  # v = 1, straight
+    np.testing.assert_allclose(new.velocity[0], [1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(new.command[0], [1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(obs.proprio[0, :2], [1.0, 0.0], atol=1e-6)
+    # Command (0, 1) at heading 0: delta = -pi/2, turn on the spot at omega_max.
+    np.testing.assert_allclose(new.position[1], [-2.0, 0.0], atol=1e-6)
+    assert new.heading[1] == pytest.approx(0.15, abs=1e-6)
+    # The velocity box and speed clip apply to the command: a = (1e6, 1e6) -> 1.5 m/s.
+    _, new, *_ = step_env(state, act([1e6, 1e6]))
+    np.testing.assert_allclose(np.hypot(*new.command[0]), 1.5, rtol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------
+# Episode rules
+# ---------------------------------------------------------------------------------------
+def test_time_limit_truncates(scene):
+    params = EnvParams.train(max_steps=5)
+    state = scene([[0.0, 0.0], [2.0, 0.0]], goal=[[5.0, 5.0], [-5.0, 5.0]], step=4)
+    *_, terminated, truncated, info = step_env(state, params=params)
+    assert bool(info["episode_done"]) and int(info["episode_length"]) == 5
+    np.testing.assert_array_equal(terminated, False)
+    np.testing.assert_array_equal(truncated, [True, True, False, False])  # moving robots only
+    assert not bool(info["episode_success"])
+    # One step earlier nothing ends.
+    *_, terminated, truncated, info = step_env(state.replace(step=jnp.int32(3)), params=params)
+    assert not bool(info["episode_done"]) and not truncated.any() and not terminated.any()
+
+
+def test_arrival_terminates_stops_and_stays_as_static_obstacle(scene):
+    state = scene(
+        [[0.0, 0.0], [1.2, 0.5]], goal=[[0.2, 0.0], [5.0, 5.0]], velocity=[[1.5, 0.0], [0.0, 0.0]]
+    )
+    obs, new, reward, terminated, truncated, info = step_env(state)
+    np.testing.assert_allclose(new.position[0], [0.15, 0.0], atol=1e-6)
+    np.testing.assert_array_equal(terminated, [True, False, False, False])
+    np.testing.assert_array_equal(truncated, False)
+    assert new.arrived[0] and not bool(info["episode_done"])
+    np.testing.assert_array_equal(new.velocity[0], 0.0)  # stopped at once
+    assert info["speed"][0] == pytest.approx(1.5)  # ... after driving this step at 1.5 m/s
+    np.testing.assert_array_equal(obs.proprio[0, :4], 0.0)  # no velocity, no v_des
+    # Robot 1 now sees a static obstacle: VO apex 0, and standing still means no threat.
+    row = obs.neighbours[1, -1]
+    np.testing.assert_allclose(row[:2], 0.0, atol=1e-7)
+    assert row[7] == 0.0 and row[6] == pytest.approx(math.hypot(1.05, 0.5) - 0.2, abs=1e-5)
+    # Later steps: it never moves, acts or earns reward, and does not terminate again.
+    for _ in range(3):
+        obs, nxt, reward, terminated, truncated, info = step_env(new, act([1.0, 1.0], [0.0, 0.0]))
+        np.testing.assert_allclose(nxt.position[0], new.position[0])
+        assert reward[0] == 0.0 and not terminated[0] and not info["acting"][0]
+        new = jax.tree.map(jnp.asarray, nxt)
+    # Driving into the arrived robot is a collision for the mover only.
+    crash = scene(
+        [[0.0, 0.0], [0.55, 0.0]],
+        goal=[[0.0, 0.0], [-5.0, 0.0]],
+        velocity=[[0.0, 0.0], [-1.0, 0.0]],
+        heading=[0.0, math.pi],
+        arrived=[True, False],
+    )
+    _, after, _, terminated, _, info = step_env(crash)
+    np.testing.assert_array_equal(info["collided_now"], [False, True, False, False])
+    assert after.arrived[0] and not after.collided[0]
+
+
+@pytest.mark.parametrize(
+    ("position", "discs", "segments", "train_hit", "eval_hit"),
+    [
+        ([[0.0, 0.0], [0.45, 0.0]], None, None, True, False),  # robots: 0.45 <= 0.5, > 0.4
+        ([[0.0, 0.0], [0.39, 0.0]], None, None, True, True),
+        ([[0.0, 0.0], [0.51, 0.0]], None, None, False, False),
+        ([[0.0, 0.0]], [[0.55, 0.0, 0.3]], None, True, False),  # disc: 0.6 vs 0.5
+        ([[0.0, 0.0]], [[0.61, 0.0, 0.3]], None, False, False),
+        ([[0.0, 0.0]], None, [[[-1.0, 0.25], [1.0, 0.25]]], True, False),  # wall: 0.3 vs 0.2
+        ([[0.0, 0.0]], None, [[[-1.0, 0.19], [1.0, 0.19]]], True, True),
+        ([[0.0, 0.0]], None, [[[0.2, 0.1], [0.2, 0.1]]], True, False),  # point wall
+        ([[0.0, 0.0]], None, [[[0.1, 0.25], [0.1, 0.25]]], True, False),  # zero-length wall
+    ],
+)
+def test_collision_rules_train_vs_evaluation(scene, position, discs, segments, train_hit, eval_hit):
+    state = scene(position, goal=[[0.0, -5.0]] * len(position), discs=discs, segments=segments)
+    for params, hit in ((TRAIN, train_hit), (EVAL, eval_hit)):
+        *_, terminated, truncated, info = step_env(state, params=params)
+        assert bool(info["collided_now"][0]) == hit
+        assert bool(terminated[0]) == hit and not truncated[0]
+        margin = params.collision_margin
+        assert bool(np.asarray(collision_flags(state, margin))[0]) == hit
+
+
+def test_reset_on_collision_truncates_the_others(scene):
+    state = scene([[0.0, 0.0], [0.45, 0.0], [3.0, 3.0]], goal=[[0, -5], [0, -5], [0, 5]])
+    params = EnvParams.train(reset_on_collision=True)
+    *_, terminated, truncated, info = step_env(state, params=params)
+    np.testing.assert_array_equal(terminated, [True, True, False, False])
+    np.testing.assert_array_equal(truncated, [False, False, True, False])
+    assert bool(info["episode_done"]) and not bool(info["episode_success"])
+    *_, terminated, truncated, info = step_env(state, params=TRAIN)  # keep going instead
+    np.testing.assert_array_equal(terminated, [True, True, False, False])
+    assert not truncated.any() and not bool(info["episode_done"])
+
+
+def test_all_arrived_ends_with_success(scene):
+    state = scene(
+        [[0.0, 0.0], [3.0, 0.0]], goal=[[0.15, 0.0], [3.15, 0.0]], velocity=[[1.0, 0.0], [1.0, 0.0]]
+    )
+    *_, terminated, truncated, info = step_env(state)
+    np.testing.assert_array_equal(terminated, [True, True, False, False])
+    assert not truncated.any()
+    assert bool(info["episode_done"]) and bool(info["episode_success"])
+
+
+def test_collided_robot_stays_put(scene):
+    state = scene(
+        [[0.0, 0.0], [0.6, 0.0]],
+        goal=[[5, 0], [-5, 0]],
+        velocity=[[1.0, 0.0], [-1.0, 0.0]],
+        heading=[0.0, math.pi],
+    )
+    _, new, *_ = step_env(state)
+    assert new.collided[:2].all()
+    np.testing.assert_array_equal(new.velocity[:2], 0.0)
+    _, nxt, reward, terminated, *_ = step_env(jax.tree.map(jnp.asarray, new), act([2, 0], [2, 0]))
+    np.testing.assert_array_equal(nxt.position, new.position)
+    assert not reward.any() and not terminated.any()
+
+
+def test_auto_reset_and_final_observation(scene):
+    params = EnvParams.train(max_steps=3)
+    state = scene([[0.0, 0.0], [2.0, 0.0]], goal=[[5.0, 5.0], [-5.0, 5.0]], step=2)
+    key = jax.random.key(7)
+    raw = to_np(_step_env(jax.random.split(key)[0], state, act([1, 0]), params))
+    out = to_np(_step(key, state, act([1, 0]), params))
+    obs, new, reward, _terminated, truncated, info = out
+    assert bool(info["episode_done"])
+    assert_trees_equal(info["final_observation"], raw[0])
+    np.testing.assert_array_equal(reward, raw[2])
+    np.testing.assert_array_equal(truncated, raw[4])
+    reset_obs, reset_state = to_np(_reset(jax.random.split(key)[1], params))
+    assert_trees_equal(new, reset_state)
+    assert_trees_equal(obs, reset_obs)
+    assert int(new.step) == 0
+    # Not done: step equals step_env.
+    state = state.replace(step=jnp.int32(0))
+    raw = to_np(_step_env(jax.random.split(key)[0], state, act([1, 0]), params))
+    out = to_np(_step(key, state, act([1, 0]), params))
+    assert_trees_equal(out[:5], raw[:5])
+    assert_trees_equal(out[5]["final_observation"], raw[0])
+
+
+# ---------------------------------------------------------------------------------------
+# Inactive slots, determinism, vmap
+# ---------------------------------------------------------------------------------------
+_CIRCLE = NavigationEnv(CircleScenario(num_robots=3, slots=5, radius=1.5))
+
+
+def _rollout(env, params, key, steps):
+    obs, state = env.reset(key, params)
+
+    def body(carry, k):
+        obs, state = carry
+        k_act, k_step = jax.random.split(k)
+        action = 3.0 * jax.random.normal(k_act, env.action_shape)
+        obs, state, reward, terminated, truncated, info = env.step(k_step, state, action, params)
+        return (obs, state), (state.position, reward, terminated, truncated, obs, info["acting"])
+
+    return jax.lax.scan(body, (obs, state), jax.random.split(key, steps))[1]
+
+
+_circle_rollout = jax.jit(lambda key: _rollout(_CIRCLE, EnvParams.train(max_steps=12), key, 30))
+
+
+def test_inactive_slots_are_inert():
+    position, reward, terminated, truncated, obs, acting = to_np(_circle_rollout(KEY))
+    parked = np.asarray(CircleScenario(num_robots=3, slots=5)(KEY).start)[3:]
+    np.testing.assert_array_equal(position[:, 3:], np.broadcast_to(parked, (30, 2, 2)))
+    assert not reward[:, 3:].any() and not terminated[:, 3:].any() and not truncated[:, 3:].any()
+    assert not acting[:, 3:].any()
+    assert not obs.proprio[:, 3:].any() and not obs.neighbour_mask[:, 3:].any()
+    # Active robots never see the inactive slots: at most 2 neighbours each.
+    assert obs.neighbour_mask[:, :3].sum(-1).max() <= 2
+    assert reward[:, :3].any() and acting[:, :3].any()  # the active robots do play
+
+
+def test_determinism():
+    first, second = to_np(_circle_rollout(KEY)), to_np(_circle_rollout(KEY))
+    assert_trees_equal(first, second)
+    other = to_np(_circle_rollout(jax.random.key(1)))
+    assert not np.array_equal(first[0], other[0])
+
+
+def test_vmap_over_environments():
+    keys = jax.random.split(jax.random.key(3), 3)
+    actions = jax.random.normal(jax.random.key(4), (3, SLOTS, 2))
+
+    @jax.jit
+    @jax.vmap
+    def reset_and_step(key, action):
+        obs, state = ENV.reset(key, TRAIN)
+        return obs, state, ENV.step(key, state, action, TRAIN)
+
+    obs, state, batched = reset_and_step(keys, actions)
+    assert obs.proprio.shape == (3, SLOTS, 6) and batched[2].shape == (3, SLOTS)
+    for b in range(3):
+        single_obs, single_state = _reset(keys[b], TRAIN)
+        single = _step(keys[b], single_state, actions[b], TRAIN)
+        pairs = zip(
+            jax.tree.leaves(jax.tree.map(lambda x, b=b: x[b], (obs, state, batched))),
+            jax.tree.leaves((single_obs, single_state, single)),
+            strict=True,
+        )
+        for got, want in pairs:
+            np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-7)
+    assert not np.allclose(batched[1].position[0], batched[1].position[1])
+
+
+def test_params_are_vmappable_leaves(scene):
+    state = scene([[0.0, 0.0], [1.0, 0.0]])
+    stacked = jax.tree.map(
+        lambda a, b: jnp.stack([jnp.asarray(a), jnp.asarray(b)]),
+        EnvParams.train(),
+        EnvParams.evaluation(),
+    )
+    obs = jax.jit(jax.vmap(ENV.observe, in_axes=(None, 0)))(state, stacked)
+    np.testing.assert_allclose(obs.proprio[:, 0, 5], [0.3, 0.4], atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------
+# Fuzzing: no NaN / Inf anywhere
+# ---------------------------------------------------------------------------------------
+_SPOTS = [
+    (0.0, 0.0),
+    (0.0, 0.0),
+    (0.1, 0.0),
+    (0.3, 0.2),
+    (1.0, -1.0),
+    (-2.0, 1.5),
+    (3.9, 0.0),
+    (0.0, 4.0),
+]
+coords = st.one_of(st.sampled_from(_SPOTS), st.tuples(st.floats(-5, 5), st.floats(-5, 5)))
+vel = st.one_of(st.just((0.0, 0.0)), st.tuples(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5)))
+huge = st.one_of(st.floats(-1e9, 1e9), st.sampled_from([0.0, 1e30, -1e30, 1e-30]))
+
+
+@settings(max_examples=50)
+@given(
+    position=st.lists(coords, min_size=SLOTS, max_size=SLOTS),
+    goal=st.lists(coords, min_size=SLOTS, max_size=SLOTS),
+    velocity=st.lists(vel, min_size=SLOTS, max_size=SLOTS),
+    heading=st.lists(st.floats(-math.pi, math.pi), min_size=SLOTS, max_size=SLOTS),
+    action=st.lists(st.tuples(huge, huge), min_size=SLOTS, max_size=SLOTS),
+    flags=st.lists(
+        st.sampled_from(["moving", "arrived", "collided", "inactive"]),
+        min_size=SLOTS,
+        max_size=SLOTS,
+    ),
+    segments=st.lists(st.tuples(coords, coords), min_size=SEGS, max_size=SEGS),
+    zero_length=st.booleans(),
+    disc=st.tuples(coords, st.floats(0.05, 1.0)),
+    step=st.integers(0, 149),
+)
+def test_fuzz_no_nan_or_inf(
+    make_state, position, goal, velocity, heading, action, flags, segments, zero_length, disc, step
+):
+    segments = np.asarray(segments, np.float32)
+    if zero_length:
+        segments[0, 1] = segments[0, 0]
+    flags = np.asarray(flags)
+    velocity = np.asarray(velocity, np.float32)
+    velocity[flags != "moving"] = 0.0
+    state = make_state(
+        position,
+        goal,
+        heading=heading,
+        velocity=velocity,
+        active=flags != "inactive",
+        arrived=flags == "arrived",
+        collided=flags == "collided",
+        segments=segments,
+        discs=[[disc[0][0], disc[0][1], disc[1]]],
+        step=step,
+    )
+    action = jnp.asarray(np.asarray(action, np.float32))
+    for params in (TRAIN, EnvParams.train()):
+        out = to_np(_step(KEY, state, action, params))
+        for leaf in jax.tree.leaves(out):
+            if np.issubdtype(leaf.dtype, np.floating):
+                assert np.all(np.isfinite(leaf))
+        obs, new, reward = out[0], out[1], out[2]
+        assert np.all(np.abs(reward) <= 20.0)  # bounded by e / f = 18 plus the free term
+        assert np.all(np.abs(new.heading) <= np.pi + 1e-6)
+        assert np.all(np.hypot(*np.moveaxis(new.velocity, -1, 0)) <= 1.5 + 1e-5)
+        assert np.all(np.abs(obs.neighbours[..., 2:6]) <= 1.0 + 1e-5)  # unit rays
+        # Stopped and inactive robots do not move (on a step without auto-reset).
+        if not bool(out[5]["episode_done"]):
+            frozen = flags != "moving"
+            np.testing.assert_array_equal(new.position[frozen], np.asarray(state.position)[frozen])
+
+
+# ---------------------------------------------------------------------------------------
+# Every scenario type
+# ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "scenario",
+    [
+        CircleScenario(num_robots=4),
+        RandomScenario(num_robots=4),
+        CorridorScenario(num_robots=4),
+        LayoutScenario(
+            [[0.0, 0.0], [2.0, 0.0], [0.0, 2.0], [2.0, 2.0]],
+            [[2.0, 2.0], [0.0, 2.0], [2.0, 0.0], [0.0, 0.0]],
+            discs=[[1.0, 1.0, 0.2]],
+            segments=[[[-1, -1], [3, -1]]],
+        ),
+        MixtureScenario((CircleScenario(num_robots=4), CorridorScenario(num_robots=4))),
+    ],
+    ids=["circle", "random", "corridor", "layout", "mixture"],
+)
+def test_every_scenario_resets_and_steps(scenario):
+    env = NavigationEnv(scenario)
+    params = EnvParams.train(reset_on_collision=False)
+
+    @jax.jit
+    def run(key):
+        obs, state = env.reset(key, params)
+
+        def body(carry, k):
+            obs, state = carry
+            to_goal = state.goal - state.position
+            action = (
+                2.0 * to_goal / jnp.maximum(jnp.linalg.norm(to_goal, axis=-1, keepdims=True), 1e-6)
+            )
+            obs, state, reward, _, _, info = env.step(k, state, action, params)
+            return (obs, state), (reward, state.position, info["episode_done"])
+
+        return obs, state, jax.lax.scan(body, (obs, state), jax.random.split(key, 20))
+
+    key = jax.random.key(11)
+    obs, state, ((last_obs, last_state), (reward, position, done)) = to_np(run(key))
+    layout = to_np(scenario(key))
+    np.testing.assert_allclose(state.position, layout.start)
+    np.testing.assert_allclose(state.goal, layout.goal)
+    np.testing.assert_allclose(state.segment, layout.segment)
+    assert not done.any() and int(last_state.step) == 20
+    for leaf in jax.tree.leaves((obs, last_obs, reward, position)):
+        if np.issubdtype(leaf.dtype, np.floating):
+            assert np.all(np.isfinite(leaf))
+    # Driving toward the goals (after turning in) brings every robot closer to its goal.
+    before = np.linalg.norm(layout.goal - layout.start, axis=-1)
+    after = np.linalg.norm(layout.goal - position[-1], axis=-1)
+    assert np.all(after < before - 0.05)
+
+
+# ---------------------------------------------------------------------------------------
+# Parameters
+# ---------------------------------------------------------------------------------------
+def test_presets():
+    train, ev = EnvParams.train(), EnvParams.evaluation()
+    assert (
+        train.dt,
+        train.safety_margin,
+        train.collision_margin,
+        train.goal_tolerance,
+        train.max_steps,
+        train.action_scale,
+        train.sensing_range,
+    ) == (0.1, 0.1, 0.1, 0.1, 150, 0.5, 4.0)
+    assert (ev.collision_margin, ev.goal_tolerance, ev.max_steps, ev.safety_margin) == (
+        0.0,
+        0.2,
+        300,
+        0.2,
+    )
+    assert ev.action_scale == 0.5  # evaluation keeps the policy's training mu
+    assert EnvParams.evaluation(max_steps=50).max_steps == 50
+    assert (train.max_speed, train.max_velocity_component, train.max_angular_speed) == (1.5,) * 3
+    assert (train.disc_horizon, train.segment_horizon, train.inverse_time_offset) == (5.0, 1.0, 0.2)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "words"),
+    [
+        ("dt", 0.0, "range"),
+        ("dt", 2.0, "range"),
+        ("dt", float("nan"), "range"),
+        ("safety_margin", -0.1, "range"),
+        ("collision_margin", -1.0, "range"),
+        ("sensing_range", 0.0, "range"),
+        ("max_speed", -1.5, "range"),
+        ("turn_time_constant", 0.0, "range"),
+        ("heading_deadband", 4.0, "range"),
+        ("goal_tolerance", 0.0, "range"),
+        ("disc_horizon", float("inf"), "range"),
+        ("max_steps", 0, "range"),
+        ("max_steps", 2.5, "integer"),
+    ],
+)
+def test_bad_params_raise(field, value, words):
+    with pytest.raises(ConfigError, match=rf"EnvParams\.{field}.*{words}"):
+        EnvParams(**{field: value})
+    with pytest.raises(ConfigError, match=rf"EnvParams\.{field}"):
+        EnvParams.train().replace(**{field: value})
+    with pytest.raises(ConfigError, match=rf"EnvParams\.{field}"):
+        EnvParams.evaluation(**{field: value})
+
+
+def test_bad_env_construction():
+    with pytest.raises(ConfigError, match=r"NavigationEnv\.kappa"):
+        NavigationEnv(CircleScenario(num_robots=2), kappa=0)
+    with pytest.raises(ConfigError, match="EnvParams"):
+        ENV.check_params({"dt": 0.1})
+    ENV.check_params(TRAIN)

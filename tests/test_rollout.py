@@ -1,0 +1,110 @@
+"""Batched episode runner: statistics consistency, recorded positions, and the arrival
+time of a lone robot against an independent step count."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from rvojax import CircleScenario, EnvParams, LayoutScenario, NavigationEnv
+from rvojax.baselines.desired import DesiredVelocityController
+from rvojax.rollout import run_episodes
+
+CONTROLLER = DesiredVelocityController()
+
+
+@pytest.fixture(scope="module")
+def crowd():
+    """A crowded circle driven by the naive controller: a mix of outcomes."""
+    env = NavigationEnv(CircleScenario(num_robots=6, radius=2.0))
+    params = EnvParams.evaluation(max_steps=45, reset_on_collision=False)
+    run = jax.jit(lambda keys: run_episodes(env, params, CONTROLLER, keys, record_positions=True))
+    stats, positions = run(jax.random.split(jax.random.key(0), 8))
+    return jax.tree.map(np.asarray, stats), np.asarray(positions), params
+
+
+def test_stats_are_consistent(crowd):
+    stats, _, params = crowd
+    e, n = stats.arrived.shape
+    assert (e, n) == (8, 6)
+    np.testing.assert_array_equal(stats.collision, stats.collided.any(axis=1))
+    np.testing.assert_array_equal(stats.success, stats.arrived.all(axis=1) & ~stats.collision)
+    np.testing.assert_array_equal(stats.timeout, ~stats.success & ~stats.collision)
+    assert not (stats.arrived & stats.collided).any()  # a robot ends one way only
+    np.testing.assert_array_equal(stats.arrival_step > 0, stats.arrived)
+    np.testing.assert_array_equal(stats.travel_steps, stats.arrival_step.max(axis=1))
+    assert np.all(stats.travel_steps <= stats.length)
+    assert np.all((stats.length >= 1) & (stats.length <= params.max_steps))
+    # On success the episode ends exactly when the last robot arrives.
+    np.testing.assert_array_equal(stats.length[stats.success], stats.travel_steps[stats.success])
+    # Every robot either arrives, collides or is still moving at the step limit.
+    unfinished = ~(stats.arrived | stats.collided).all(axis=1)
+    np.testing.assert_array_equal(stats.length[unfinished], params.max_steps)
+    assert np.all((stats.mean_speed >= 0.0) & (stats.mean_speed <= 1.5 + 1e-5))
+    assert stats.collision.any()  # the naive controller crashes in the middle of the ring
+
+
+def test_recorded_positions(crowd):
+    stats, positions, params = crowd
+    assert positions.shape == (8, params.max_steps + 1, 6, 2)
+    ring = np.asarray(CircleScenario(num_robots=6, radius=2.0)(jax.random.key(0)).start)
+    np.testing.assert_allclose(np.linalg.norm(positions[:, 0], axis=-1), 2.0, atol=1e-5)
+    np.testing.assert_allclose(
+        np.sort(np.linalg.norm(positions[:, 0] - ring[0], axis=-1), 1)[:, 0], 0.0, atol=1e-5
+    )
+    steps = np.linalg.norm(np.diff(positions, axis=1), axis=-1)
+    assert steps.max() <= 1.5 * params.dt + 1e-5  # speed limit
+    for ep in range(8):
+        # Frozen after the episode ends; arrived and collided robots stop at once.
+        assert not steps[ep, stats.length[ep] :].any()
+        for i in range(6):
+            if stats.arrived[ep, i]:
+                assert not steps[ep, stats.arrival_step[ep, i] :, i].any()
+
+
+def ramp_steps(distance, tolerance, mu=0.5, increment=1.0, speed=1.5, dt=0.1):
+    """Steps for a robot aimed at its goal, accelerating by ``mu * increment`` per step up
+    to ``speed``, to come within ``tolerance``: a plain 1-d count."""
+    travelled, velocity, steps = 0.0, 0.0, 0
+    while distance - travelled > tolerance:
+        velocity = min(speed, velocity + mu * increment)
+        travelled += velocity * dt
+        steps += 1
+    return steps
+
+
+@pytest.mark.parametrize(
+    "params", [EnvParams.train(), EnvParams.evaluation()], ids=["train", "evaluation"]
+)
+def test_lone_robot_arrival_time(params):
+    # Two robots 10 m apart (beyond sensing range), so each is alone: one aimed at its
+    # goal, one facing 90 degrees away from it.
+    env = NavigationEnv(
+        LayoutScenario(
+            [[0.0, 0.0], [0.0, 10.0]], [[6.0, 0.0], [6.0, 10.0]], heading=[0.0, math.pi / 2]
+        )
+    )
+    run = jax.jit(lambda keys: run_episodes(env, params, CONTROLLER, keys, record_positions=True))
+    stats, positions = jax.tree.map(np.asarray, run(jax.random.split(jax.random.key(1), 1)))
+    assert stats.success[0] and not stats.collision[0]
+    tol = params.goal_tolerance
+    expected = ramp_steps(6.0, tol)
+    assert expected == pytest.approx(6.0 / 1.5 / params.dt, abs=2)
+    assert stats.arrival_step[0, 0] == expected
+    # The turned robot first turns in at 1.5 rad/s (pi/2 takes ~10.5 steps, part of it
+    # while already driving), so it is later, but by less than the full turn time.
+    turn = (math.pi / 2) / params.max_angular_speed / params.dt
+    assert expected < stats.arrival_step[0, 1] <= expected + math.ceil(turn) + 2
+    assert stats.travel_steps[0] == stats.arrival_step[0].max() == stats.length[0]
+    for i in range(2):
+        final = positions[0, stats.arrival_step[0, i], i]
+        assert np.linalg.norm(final - [6.0, 10.0 * i]) <= tol
+    # The straight robot never leaves the x axis.
+    np.testing.assert_allclose(positions[0, :, 0, 1], 0.0, atol=1e-6)
+    # Mean speed = path length / time moving, from the recorded positions.
+    path = np.linalg.norm(np.diff(positions[0], axis=0), axis=-1).sum(axis=0)
+    per_robot = path / (stats.arrival_step[0] * params.dt)
+    assert stats.mean_speed[0] == pytest.approx(per_robot.mean(), rel=2e-3)
