@@ -26,11 +26,16 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m rvojax.demo",
         description="Run the naive desired-velocity controller and print per-episode outcomes.",
     )
-    parser.add_argument("--scenario", default="circle", choices=scenario_names(),
-                        help="scenario generator (default: circle)")
+    parser.add_argument(
+        "--scenario",
+        default="circle",
+        choices=scenario_names(),
+        help="scenario generator (default: circle)",
+    )
     parser.add_argument("--robots", type=int, default=10, help="robots per episode (default: 10)")
-    parser.add_argument("--episodes", type=int, default=8,
-                        help="episodes, all run in parallel (default: 8)")
+    parser.add_argument(
+        "--episodes", type=int, default=8, help="episodes, all run in parallel (default: 8)"
+    )
     parser.add_argument("--seed", type=int, default=0, help="PRNG seed (default: 0)")
     parser.add_argument("--max-steps", type=int, default=300, help="step limit (default: 300)")
     args = parser.parse_args(argv)
@@ -43,12 +48,16 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     stats = jax.device_get(run(keys))
     elapsed = time.perf_counter() - start
-    print(f"{args.scenario} scenario, {args.robots} robots, desired-velocity controller, "
-          f"{args.episodes} episodes of up to {args.max_steps} steps ({elapsed:.1f} s incl. compile)")
+    print(
+        f"{args.scenario} scenario, {args.robots} robots, desired-velocity controller, "
+        f"{args.episodes} episodes of up to {args.max_steps} steps ({elapsed:.1f} s incl. compile)"
+    )
     for i in range(args.episodes):
-        print(f"episode {i}: arrived {int(stats.arrived[i].sum())}/{args.robots}, "
-              f"robots in collision {int(stats.collided[i].sum())}, "
-              f"steps {int(stats.length[i])}, success {bool(stats.success[i])}")
+        print(
+            f"episode {i}: arrived {int(stats.arrived[i].sum())}/{args.robots}, "
+            f"robots in collision {int(stats.collided[i].sum())}, "
+            f"steps {int(stats.length[i])}, success {bool(stats.success[i])}"
+        )
     print(f"success rate {np.mean(stats.success):.2f}")
     return 0
 

@@ -109,9 +109,17 @@ class EnvParams:
         for name in ("safety_margin", "collision_margin", "stop_speed", "arc_threshold"):
             check_range(o, name, getattr(self, name), 0.0, 10.0)
         for name in (
-            "sensing_range", "max_velocity_component", "max_speed", "desired_speed",
-            "max_angular_speed", "turn_time_constant", "action_scale", "goal_tolerance",
-            "disc_horizon", "segment_horizon", "inverse_time_offset",
+            "sensing_range",
+            "max_velocity_component",
+            "max_speed",
+            "desired_speed",
+            "max_angular_speed",
+            "turn_time_constant",
+            "action_scale",
+            "goal_tolerance",
+            "disc_horizon",
+            "segment_horizon",
+            "inverse_time_offset",
         ):
             check_range(o, name, getattr(self, name), 0.0, 1e4, low_open=True)
         check_range(o, "heading_deadband", self.heading_deadband, 0.0, 3.14159266)
@@ -128,9 +136,7 @@ class EnvParams:
         """The paper's test protocol (SPEC section 7, the authors' test scripts): true
         body contact counts as collision, goal tolerance 0.2 m, 300-step episodes,
         safety margin 0.2 m. ``action_scale`` must match the policy's training value."""
-        values = dict(
-            collision_margin=0.0, goal_tolerance=0.2, max_steps=300, safety_margin=0.2
-        )
+        values = dict(collision_margin=0.0, goal_tolerance=0.2, max_steps=300, safety_margin=0.2)
         values.update(overrides)
         return cls(**values)
 
@@ -253,12 +259,26 @@ class NavigationEnv:
     def observe(self, state: EnvState, params: EnvParams) -> Observation:
         """Observation of every robot in ``state`` (pure; ``(N, ...)`` arrays)."""
         return build_observation(
-            state.position, state.heading, state.velocity, state.command, state.goal,
-            state.radius, state.active, state.stopped, state.segment, state.segment_mask,
-            state.disc_position, state.disc_radius, state.disc_mask, kappa=self.kappa,
-            safety_margin=params.safety_margin, sensing_range=params.sensing_range,
-            desired_speed=params.desired_speed, goal_tolerance=params.goal_tolerance,
-            disc_horizon=params.disc_horizon, segment_horizon=params.segment_horizon,
+            state.position,
+            state.heading,
+            state.velocity,
+            state.command,
+            state.goal,
+            state.radius,
+            state.active,
+            state.stopped,
+            state.segment,
+            state.segment_mask,
+            state.disc_position,
+            state.disc_radius,
+            state.disc_mask,
+            kappa=self.kappa,
+            safety_margin=params.safety_margin,
+            sensing_range=params.sensing_range,
+            desired_speed=params.desired_speed,
+            goal_tolerance=params.goal_tolerance,
+            disc_horizon=params.disc_horizon,
+            segment_horizon=params.segment_horizon,
             inverse_time_offset=params.inverse_time_offset,
         )
 
@@ -312,25 +332,42 @@ class NavigationEnv:
             state.position, state.goal, ~acting, params.desired_speed, params.goal_tolerance
         )
         command = kin.command_velocity(
-            state.velocity, action, params.action_scale, params.max_velocity_component,
+            state.velocity,
+            action,
+            params.action_scale,
+            params.max_velocity_component,
             params.max_speed,
         )
         command = jnp.where(acting[:, None], command, 0.0)
 
         # The reward judges the command against the cones of the pre-step state.
         terms = neighbour_terms(
-            state.position, state.velocity, command, state.radius, state.active,
-            state.stopped, state.segment, state.segment_mask, state.disc_position,
-            state.disc_radius, state.disc_mask, safety_margin=params.safety_margin,
-            sensing_range=params.sensing_range, disc_horizon=params.disc_horizon,
+            state.position,
+            state.velocity,
+            command,
+            state.radius,
+            state.active,
+            state.stopped,
+            state.segment,
+            state.segment_mask,
+            state.disc_position,
+            state.disc_radius,
+            state.disc_mask,
+            safety_margin=params.safety_margin,
+            sensing_range=params.sensing_range,
+            disc_horizon=params.disc_horizon,
             segment_horizon=params.segment_horizon,
             inverse_time_offset=params.inverse_time_offset,
         )
         min_collision_time = jnp.min(terms.collision_time, axis=1, initial=jnp.inf)
 
         linear, angular = kin.omni_to_unicycle(
-            command, state.heading, params.turn_time_constant, params.max_angular_speed,
-            params.heading_deadband, params.stop_speed,
+            command,
+            state.heading,
+            params.turn_time_constant,
+            params.max_angular_speed,
+            params.heading_deadband,
+            params.stop_speed,
         )
         new_position, new_heading = kin.integrate_unicycle(
             state.position, state.heading, linear, angular, params.dt, params.arc_threshold
@@ -339,7 +376,10 @@ class NavigationEnv:
         heading = jnp.where(acting, new_heading, state.heading)
         velocity = jnp.where(acting[:, None], kin.heading_velocity(linear, heading), 0.0)
         moved = state.replace(
-            position=position, heading=heading, velocity=velocity, command=command,
+            position=position,
+            heading=heading,
+            velocity=velocity,
+            command=command,
             step=state.step + 1,
         )
 
@@ -354,8 +394,9 @@ class NavigationEnv:
             arrived=state.arrived | arrived_now,
             collided=state.collided | collided_now,
         )
-        reward = rvo_reward(command, v_des, min_collision_time, arrived_now, collided_now,
-                            params.reward)
+        reward = rvo_reward(
+            command, v_des, min_collision_time, arrived_now, collided_now, params.reward
+        )
         reward = jnp.where(acting, reward, 0.0)
 
         still_moving = new_state.moving

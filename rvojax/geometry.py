@@ -195,17 +195,13 @@ def clip_segment_to_disc(
     # A zero-length segment is a point: inside iff the point is in the disc.
     s_lo = jnp.where(nonzero, s_lo, 0.0)
     s_hi = jnp.where(nonzero, s_hi, 0.0)
-    nonempty = jnp.where(
-        nonzero, (discriminant >= 0.0) & (s_lo < s_hi) | (cc <= 0.0), cc <= 0.0
-    )
+    nonempty = jnp.where(nonzero, (discriminant >= 0.0) & (s_lo < s_hi) | (cc <= 0.0), cc <= 0.0)
     clipped_start = start + s_lo[..., None] * direction
     clipped_end = start + s_hi[..., None] * direction
     return clipped_start, clipped_end, nonempty
 
 
-def segment_cone(
-    position: Array, start: Array, end: Array, radius: Array
-) -> tuple[Array, Array]:
+def segment_cone(position: Array, start: Array, end: Array, radius: Array) -> tuple[Array, Array]:
     """Unit left and right rays of the velocity obstacle of a static segment.
 
     The rays point from ``position`` toward the two endpoints, the counter-clockwise one

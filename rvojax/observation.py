@@ -58,7 +58,10 @@ class NeighbourTerms:
 
 
 def desired_velocity(
-    position: Array, goal: Array, stopped: Array, desired_speed: float | Array,
+    position: Array,
+    goal: Array,
+    stopped: Array,
+    desired_speed: float | Array,
     goal_tolerance: float | Array,
 ) -> Array:
     """``v_des = speed * unit(goal - p)``, zero within ``goal_tolerance`` or when stopped.
@@ -71,9 +74,16 @@ def desired_velocity(
 
 
 def _disc_terms(
-    ego_position: Array, ego_velocity: Array, ego_command: Array, ego_radius: Array,
-    other_position: Array, other_velocity: Array, other_radius: Array, other_static: Array,
-    valid: Array, horizon: float | Array,
+    ego_position: Array,
+    ego_velocity: Array,
+    ego_command: Array,
+    ego_radius: Array,
+    other_position: Array,
+    other_velocity: Array,
+    other_radius: Array,
+    other_static: Array,
+    valid: Array,
+    horizon: float | Array,
 ) -> tuple[Array, Array, Array, Array, Array]:
     """Cone, distance and collision time for every (ego, disc) pair: ``(N, M, ...)``."""
     relative = other_position[None, :, :] - ego_position[:, None, :]
@@ -94,8 +104,13 @@ def _disc_terms(
 
 
 def _segment_terms(
-    ego_position: Array, ego_command: Array, ego_radius: Array, segment: Array,
-    segment_mask: Array, sensing_range: float | Array, horizon: float | Array,
+    ego_position: Array,
+    ego_command: Array,
+    ego_radius: Array,
+    segment: Array,
+    segment_mask: Array,
+    sensing_range: float | Array,
+    horizon: float | Array,
 ) -> tuple[Array, Array, Array, Array, Array, Array]:
     """VO of every (ego, segment) pair after clipping to the sensing disc: ``(N, S, ...)``."""
     p = ego_position[:, None, :]
@@ -115,10 +130,22 @@ def _segment_terms(
 
 
 def neighbour_terms(
-    position: Array, velocity: Array, command: Array, radius: Array, active: Array,
-    stopped: Array, segment: Array, segment_mask: Array, disc_position: Array,
-    disc_radius: Array, disc_mask: Array, *, safety_margin: float | Array,
-    sensing_range: float | Array, disc_horizon: float | Array, segment_horizon: float | Array,
+    position: Array,
+    velocity: Array,
+    command: Array,
+    radius: Array,
+    active: Array,
+    stopped: Array,
+    segment: Array,
+    segment_mask: Array,
+    disc_position: Array,
+    disc_radius: Array,
+    disc_mask: Array,
+    *,
+    safety_margin: float | Array,
+    sensing_range: float | Array,
+    disc_horizon: float | Array,
+    segment_horizon: float | Array,
     inverse_time_offset: float | Array,
 ) -> NeighbourTerms:
     """RVO/VO terms of every robot against every candidate (robots, discs, segments).
@@ -148,14 +175,30 @@ def neighbour_terms(
         active[:, None] & active[None, :] & ~jnp.eye(n, dtype=bool) & (gap <= sensing_range)
     )
     robots = _disc_terms(
-        position, velocity, command, ego_radius, position, velocity, radius, stopped,
-        robot_valid, disc_horizon,
+        position,
+        velocity,
+        command,
+        ego_radius,
+        position,
+        velocity,
+        radius,
+        stopped,
+        robot_valid,
+        disc_horizon,
     )
     disc_gap = geo.norm(disc_position[None, :, :] - position[:, None, :])
     disc_valid = active[:, None] & disc_mask[None, :] & (disc_gap <= sensing_range)
     discs = _disc_terms(
-        position, velocity, command, ego_radius, disc_position, jnp.zeros_like(disc_position),
-        disc_radius, jnp.ones_like(disc_mask), disc_valid, disc_horizon,
+        position,
+        velocity,
+        command,
+        ego_radius,
+        disc_position,
+        jnp.zeros_like(disc_position),
+        disc_radius,
+        jnp.ones_like(disc_mask),
+        disc_valid,
+        disc_horizon,
     )
     *segments, segment_valid = _segment_terms(
         position, command, ego_radius, segment, segment_mask, sensing_range, segment_horizon
@@ -173,9 +216,7 @@ def neighbour_terms(
         [apex, left, right, distance[..., None], inverse_time[..., None]], axis=-1
     )
     features = jnp.where(valid[..., None], features, 0.0)
-    return NeighbourTerms(
-        features=features, collision_time=time, distance=distance, valid=valid
-    )
+    return NeighbourTerms(features=features, collision_time=time, distance=distance, valid=valid)
 
 
 def select_neighbours(terms: NeighbourTerms, kappa: int) -> tuple[Array, Array]:
@@ -211,21 +252,49 @@ def select_neighbours(terms: NeighbourTerms, kappa: int) -> tuple[Array, Array]:
 
 
 def build_observation(
-    position: Array, heading: Array, velocity: Array, command: Array, goal: Array,
-    radius: Array, active: Array, stopped: Array, segment: Array, segment_mask: Array,
-    disc_position: Array, disc_radius: Array, disc_mask: Array, *, kappa: int,
-    safety_margin: float | Array, sensing_range: float | Array, desired_speed: float | Array,
-    goal_tolerance: float | Array, disc_horizon: float | Array, segment_horizon: float | Array,
+    position: Array,
+    heading: Array,
+    velocity: Array,
+    command: Array,
+    goal: Array,
+    radius: Array,
+    active: Array,
+    stopped: Array,
+    segment: Array,
+    segment_mask: Array,
+    disc_position: Array,
+    disc_radius: Array,
+    disc_mask: Array,
+    *,
+    kappa: int,
+    safety_margin: float | Array,
+    sensing_range: float | Array,
+    desired_speed: float | Array,
+    goal_tolerance: float | Array,
+    disc_horizon: float | Array,
+    segment_horizon: float | Array,
     inverse_time_offset: float | Array,
 ) -> Observation:
     """The full observation of every robot slot from plain arrays (see
     :func:`neighbour_terms` for the arguments). ``command`` is the velocity commanded at
     the step that led here (zero after a reset). Inactive slots get zero observations."""
     terms = neighbour_terms(
-        position, velocity, command, radius, active, stopped, segment, segment_mask,
-        disc_position, disc_radius, disc_mask, safety_margin=safety_margin,
-        sensing_range=sensing_range, disc_horizon=disc_horizon,
-        segment_horizon=segment_horizon, inverse_time_offset=inverse_time_offset,
+        position,
+        velocity,
+        command,
+        radius,
+        active,
+        stopped,
+        segment,
+        segment_mask,
+        disc_position,
+        disc_radius,
+        disc_mask,
+        safety_margin=safety_margin,
+        sensing_range=sensing_range,
+        disc_horizon=disc_horizon,
+        segment_horizon=segment_horizon,
+        inverse_time_offset=inverse_time_offset,
     )
     neighbours, mask = select_neighbours(terms, kappa)
     v_des = desired_velocity(position, goal, stopped, desired_speed, goal_tolerance)

@@ -107,9 +107,7 @@ def make_layout(
     disc_position = (
         jnp.zeros((0, 2)) if disc_position is None else jnp.asarray(disc_position, jnp.float32)
     )
-    disc_radius = (
-        jnp.zeros((0,)) if disc_radius is None else jnp.asarray(disc_radius, jnp.float32)
-    )
+    disc_radius = jnp.zeros((0,)) if disc_radius is None else jnp.asarray(disc_radius, jnp.float32)
     layout = Layout(
         start=jnp.asarray(start, jnp.float32),
         goal=jnp.asarray(goal, jnp.float32),
@@ -147,9 +145,7 @@ def _random_headings(key: Array, n: int) -> Array:
 def _check_slots(owner: str, num_robots: int, num_slots: int | None) -> None:
     check_range(owner, "num_robots", num_robots, 1, integer=True)
     if num_slots is not None and num_slots < num_robots:
-        raise ConfigError(
-            f"{owner}.slots = {num_slots} must be >= num_robots = {num_robots}"
-        )
+        raise ConfigError(f"{owner}.slots = {num_slots} must be >= num_robots = {num_robots}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -214,11 +210,13 @@ class CircleScenario:
                 k_jit, (2, n, 2), minval=-self.position_jitter, maxval=self.position_jitter
             )
             start, goal = start + noise[0], goal + noise[1]
-        return make_layout(start, goal, _random_headings(k_head, n), self.body_radius, self.num_slots)
+        return make_layout(
+            start, goal, _random_headings(k_head, n), self.body_radius, self.num_slots
+        )
 
 
 def _lattice_capacity(size: float, min_distance: float) -> int:
-    per_side = int(math.floor(size / min_distance + 1e-9)) + 1
+    per_side = math.floor(size / min_distance + 1e-9) + 1
     return per_side * per_side
 
 
@@ -307,7 +305,7 @@ class RandomScenario:
         return jnp.where(kept == count, points, self._lattice_points(k_fallback))
 
     def _lattice_points(self, key: Array) -> Array:
-        per_side = int(math.floor(self.size / self.min_distance + 1e-9)) + 1
+        per_side = math.floor(self.size / self.min_distance + 1e-9) + 1
         spacing = self.size / max(per_side - 1, 1)
         k_perm, k_jit = jax.random.split(key)
         cells = jax.random.permutation(k_perm, per_side * per_side)[: 2 * self.num_robots]
@@ -395,7 +393,7 @@ class CorridorScenario:
     @property
     def per_rank(self) -> int:
         usable = self.width - 2.0 * self.wall_clearance
-        return int(math.floor(usable / self.spacing + 1e-9)) + 1 if usable >= 0 else 0
+        return math.floor(usable / self.spacing + 1e-9) + 1 if usable >= 0 else 0
 
     @property
     def num_slots(self) -> int:
@@ -432,8 +430,12 @@ class CorridorScenario:
             np.float32,
         )
         return make_layout(
-            jnp.asarray(start), jnp.asarray(goal), jnp.asarray(heading, jnp.float32),
-            self.body_radius, self.num_slots, segment=jnp.asarray(walls),
+            jnp.asarray(start),
+            jnp.asarray(goal),
+            jnp.asarray(heading, jnp.float32),
+            self.body_radius,
+            self.num_slots,
+            segment=jnp.asarray(walls),
         )
 
 
@@ -494,9 +496,14 @@ class LayoutScenario:
             discs = np.asarray(self.discs, np.float32).reshape(-1, 3)
             if np.any(discs[:, 2] <= 0):
                 raise ConfigError(f"{owner}.discs radii (third column) must be positive")
+        _check_clear_of_obstacles(owner, start, radius, segments, discs)
         for name, value in (
-            ("start", start), ("goal", goal), ("radius", radius), ("heading", heading),
-            ("segments", segments), ("discs", discs),
+            ("start", start),
+            ("goal", goal),
+            ("radius", radius),
+            ("heading", heading),
+            ("segments", segments),
+            ("discs", discs),
         ):
             object.__setattr__(self, name, value)
 
@@ -517,13 +524,35 @@ class LayoutScenario:
         return self.discs.shape[0]
 
     def __call__(self, key: Array) -> Layout:
-        heading = (
-            _random_headings(key, self.num_robots) if self.heading is None else self.heading
-        )
+        heading = _random_headings(key, self.num_robots) if self.heading is None else self.heading
         return make_layout(
-            self.start, self.goal, heading, self.radius, self.num_slots,
-            segment=self.segments, disc_position=self.discs[:, :2], disc_radius=self.discs[:, 2],
+            self.start,
+            self.goal,
+            heading,
+            self.radius,
+            self.num_slots,
+            segment=self.segments,
+            disc_position=self.discs[:, :2],
+            disc_radius=self.discs[:, 2],
         )
+
+
+def _check_clear_of_obstacles(
+    owner: str, start: np.ndarray, radius: np.ndarray, segments: np.ndarray, discs: np.ndarray
+) -> None:
+    """Raise ConfigError if a start position touches a segment or a static disc."""
+    for k, (a, b) in enumerate(segments):
+        d = b - a
+        s = np.clip(((start - a) @ d) / max(float(d @ d), 1e-12), 0.0, 1.0)
+        gap = np.linalg.norm(start - (a + s[:, None] * d), axis=-1)
+        if np.any(gap <= radius):
+            i = int(np.argmax(gap <= radius))
+            raise ConfigError(f"{owner}: robot {i} starts touching segment {k}")
+    for k, (x, y, r) in enumerate(discs):
+        gap = np.linalg.norm(start - np.array([x, y]), axis=-1)
+        if np.any(gap <= radius + r):
+            i = int(np.argmax(gap <= radius + r))
+            raise ConfigError(f"{owner}: robot {i} starts touching disc {k}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -567,9 +596,10 @@ class MixtureScenario:
 
     def __call__(self, key: Array) -> Layout:
         k_pick, k_gen = jax.random.split(key)
+        keys = jax.random.split(k_gen, len(self.scenarios))
         layouts = [
             s(k).padded(self.num_slots, self.num_segments, self.num_discs)
-            for s, k in zip(self.scenarios, jax.random.split(k_gen, len(self.scenarios)))
+            for s, k in zip(self.scenarios, keys, strict=True)
         ]
         p = None if self.probabilities is None else jnp.asarray(self.probabilities)
         index = jax.random.choice(k_pick, len(layouts), p=None if p is None else p / p.sum())

@@ -43,12 +43,16 @@ def check_range(
     if integer and not float(value).is_integer():
         raise ConfigError(f"{owner}.{name} must be an integer, got {value!r}")
     v = float(value)
-    ok = math.isfinite(v) or (v == high == math.inf) or (v == low == -math.inf)
+    # No config field is meaningful at infinity (an infinite radius or size would put
+    # inf/NaN into the simulation), so non-finite values are always rejected.
+    ok = math.isfinite(v)
     ok = ok and (v > low if low_open else v >= low) and (v < high if high_open else v <= high)
     if not ok:
         lo = "(" if low_open else "["
         hi = ")" if high_open else "]"
-        raise ConfigError(f"{owner}.{name} = {value!r} is outside the allowed range {lo}{low}, {high}{hi}")
+        raise ConfigError(
+            f"{owner}.{name} = {value!r} is outside the allowed range {lo}{low}, {high}{hi}"
+        )
 
 
 def check_choice(owner: str, name: str, value: Any, choices: tuple[Any, ...]) -> None:

@@ -295,3 +295,14 @@ def test_make_scenario():
     assert isinstance(scen, RandomScenario) and scen.num_robots == 7 and scen.size == 12.0
     with pytest.raises(ConfigError, match="unknown scenario"):
         make_scenario("maze", 4)
+
+
+def test_layout_start_touching_obstacle_raises():
+    with pytest.raises(ConfigError, match="touching segment 0"):
+        LayoutScenario(start=[[0.0, 0.1]], goal=[[3.0, 0.0]], segments=[[[-1, 0], [1, 0]]])
+    with pytest.raises(ConfigError, match="touching disc 0"):
+        LayoutScenario(start=[[0.0, 0.0]], goal=[[3.0, 0.0]], discs=[[0.3, 0.0, 0.2]])
+    # Clear of both: accepted.
+    LayoutScenario(
+        start=[[0.0, 1.0]], goal=[[3.0, 1.0]], segments=[[[-1, 0], [1, 0]]], discs=[[0, -1, 0.2]]
+    )

@@ -38,8 +38,8 @@ def test_not_concrete_numbers(value):
         (5.0, dict(low=0.0, high=4.0), False),
         (math.nan, dict(), False),
         (math.inf, dict(low=0.0, high=1e4), False),
-        (math.inf, dict(low=0.0), True),  # an infinite upper bound admits infinity
-        (-math.inf, dict(low=-math.inf), True),
+        (math.inf, dict(low=0.0), False),  # infinity is never a valid config value
+        (-math.inf, dict(low=-math.inf), False),
         (3, dict(low=1, integer=True), True),
         (3.0, dict(low=1, integer=True), True),
         (2.5, dict(low=1, integer=True), False),

@@ -26,12 +26,13 @@ class DesiredVelocityController:
     max_increment: float | None = 1.0
     name: str = "desired"
 
-    def __call__(
-        self, key: Array, obs: Observation, state: EnvState, params: EnvParams
-    ) -> Array:
+    def __call__(self, key: Array, obs: Observation, state: EnvState, params: EnvParams) -> Array:
         del key, obs
         v_des = desired_velocity(
-            state.position, state.goal, ~state.moving, params.desired_speed,
+            state.position,
+            state.goal,
+            ~state.moving,
+            params.desired_speed,
             params.goal_tolerance,
         )
         action = command_to_action(v_des, state, params)
