@@ -1,0 +1,206 @@
+"""Training configuration: frozen dataclasses, named presets, a curriculum of stages.
+
+Everything the trainer uses is here, so one :class:`TrainConfig` (stored as JSON next to
+every checkpoint) reproduces a run. Presets:
+
+- ``default``: rvojax's fast setting, tuned to reach the paper's success rates on a
+  2-core CPU (see BENCHMARKS.md for the measured curve and the reasons for each change);
+- ``paper``: the authors' hyperparameters (SPEC section 6), for reference runs;
+- ``smoke``: a seconds-long run for tests and CI.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from rvojax.env import EnvParams
+from rvojax.networks import NetworkConfig
+from rvojax.ppo import PPOConfig
+from rvojax.scenarios import CircleScenario, MixtureScenario, RandomScenario, Scenario
+from rvojax.validation import ConfigError, check_choice, check_range
+
+
+@dataclasses.dataclass(frozen=True)
+class StageConfig:
+    """One curriculum stage.
+
+    Attributes:
+      num_robots: robots per training episode.
+      iterations: PPO iterations in this stage.
+      circle_radius: radius of the training circle (m).
+      random_rotation: rotate the ring randomly at each reset (the authors never
+        re-randomise start positions).
+      position_jitter: uniform start/goal noise per axis (m).
+      random_fraction: probability that an episode is drawn from the random scenario
+        instead of the circle (0: circle only, as in the paper).
+      random_size: side of the random scenario's square (m).
+    """
+
+    num_robots: int = 10
+    iterations: int = 100
+    circle_radius: float = 4.0
+    random_rotation: bool = True
+    position_jitter: float = 0.0
+    random_fraction: float = 0.0
+    random_size: float = 10.0
+
+    def __post_init__(self) -> None:
+        check_range("StageConfig", "num_robots", self.num_robots, 1, 256, integer=True)
+        check_range("StageConfig", "iterations", self.iterations, 0, 10**7, integer=True)
+        check_range("StageConfig", "random_fraction", self.random_fraction, 0.0, 1.0)
+        # Building the scenario validates its geometry at construction time.
+        self.scenario()
+
+    def scenario(self) -> Scenario:
+        circle = CircleScenario(
+            num_robots=self.num_robots,
+            radius=self.circle_radius,
+            random_rotation=self.random_rotation,
+            position_jitter=self.position_jitter,
+        )
+        if self.random_fraction <= 0.0:
+            return circle
+        random = RandomScenario(num_robots=self.num_robots, size=self.random_size)
+        if self.random_fraction >= 1.0:
+            return random
+        return MixtureScenario((circle, random), (1.0 - self.random_fraction, self.random_fraction))
+
+
+@dataclasses.dataclass(frozen=True)
+class ValidationConfig:
+    """Periodic evaluation during training, on seeds disjoint from ``eval.py``'s.
+
+    Attributes:
+      every: evaluate every this many iterations (0: only at the end of each stage).
+      episodes: episodes per setting.
+      robots: robot numbers evaluated (circle scenario, paper protocol).
+      scenario: ``circle`` or ``random``.
+      seed: base seed of the validation episodes.
+    """
+
+    every: int = 20
+    episodes: int = 50
+    robots: tuple[int, ...] = (10, 20)
+    scenario: str = "circle"
+    seed: int = 10_007
+
+    def __post_init__(self) -> None:
+        check_range("ValidationConfig", "every", self.every, 0, 10**7, integer=True)
+        check_range("ValidationConfig", "episodes", self.episodes, 1, 10**6, integer=True)
+        check_choice("ValidationConfig", "scenario", self.scenario, ("circle", "random"))
+        object.__setattr__(self, "robots", tuple(int(r) for r in self.robots))
+        if not self.robots:
+            raise ConfigError("ValidationConfig.robots must not be empty")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """A whole training run.
+
+    Attributes:
+      name: preset or run name (recorded in checkpoints and the policy).
+      seed: PRNG seed of the run (same seed, same run).
+      env: simulator parameters used for training (:class:`~rvojax.env.EnvParams`).
+      network: actor-critic architecture.
+      ppo: PPO hyperparameters.
+      stages: the curriculum, walked in order.
+      validation: periodic evaluation (selects the best checkpoint).
+      kappa: neighbour slots in the observation.
+      checkpoint_every: save the full training state every this many iterations.
+      max_minutes: stop (with a final checkpoint) after this wall time; None: no limit.
+    """
+
+    name: str = "default"
+    seed: int = 0
+    env: EnvParams = EnvParams()
+    network: NetworkConfig = NetworkConfig()
+    ppo: PPOConfig = PPOConfig()
+    stages: tuple[StageConfig, ...] = (StageConfig(4, 50), StageConfig(10, 200))
+    validation: ValidationConfig = ValidationConfig()
+    kappa: int = 5
+    checkpoint_every: int = 20
+    max_minutes: float | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "stages", tuple(self.stages))
+        if not self.stages:
+            raise ConfigError("TrainConfig.stages must not be empty")
+        check_range("TrainConfig", "kappa", self.kappa, 1, 64, integer=True)
+        check_range(
+            "TrainConfig", "checkpoint_every", self.checkpoint_every, 1, 10**7, integer=True
+        )
+        if self.max_minutes is not None:
+            check_range("TrainConfig", "max_minutes", self.max_minutes, 0.0, low_open=True)
+
+    @property
+    def total_iterations(self) -> int:
+        return sum(stage.iterations for stage in self.stages)
+
+
+def default_config(**overrides: Any) -> TrainConfig:
+    """rvojax's fast preset (what ``python train.py`` runs)."""
+    ppo = PPOConfig(
+        num_envs=64,
+        rollout_steps=64,
+        epochs=4,
+        minibatches=4,
+        actor_lr=3e-4,
+        critic_lr=1e-3,
+        encoder_lr=3e-4,
+        target_kl=0.02,
+        max_grad_norm=0.5,
+    )
+    values: dict[str, Any] = dict(
+        name="default",
+        network=NetworkConfig(gru_hidden=64, actor_hidden=(128, 128), critic_hidden=(128, 128)),
+        ppo=ppo,
+        stages=(
+            StageConfig(num_robots=4, iterations=40),
+            StageConfig(num_robots=10, iterations=400),
+        ),
+        max_minutes=60.0,
+    )
+    values.update(overrides)
+    return TrainConfig(**values)
+
+
+def paper_config(**overrides: Any) -> TrainConfig:
+    """The authors' setting: paper-sized network, full-batch PPO with their learning
+    rates and iteration counts, 4 robots for 250 epochs then 10 robots for 1500."""
+    values: dict[str, Any] = dict(
+        name="paper",
+        network=NetworkConfig.paper(),
+        ppo=PPOConfig.paper(),
+        stages=(
+            StageConfig(num_robots=4, iterations=250, random_rotation=False),
+            StageConfig(num_robots=10, iterations=1500, random_rotation=False),
+        ),
+        validation=ValidationConfig(every=50),
+        checkpoint_every=50,
+    )
+    values.update(overrides)
+    return TrainConfig(**values)
+
+
+def smoke_config(**overrides: Any) -> TrainConfig:
+    """A tiny run (seconds) exercising every code path: two stages, validation, checkpoints."""
+    values: dict[str, Any] = dict(
+        name="smoke",
+        network=NetworkConfig(gru_hidden=16, actor_hidden=(32,), critic_hidden=(32,)),
+        ppo=PPOConfig(num_envs=4, rollout_steps=16, epochs=1, minibatches=2),
+        stages=(StageConfig(num_robots=2, iterations=2), StageConfig(num_robots=3, iterations=2)),
+        validation=ValidationConfig(every=2, episodes=2, robots=(3,)),
+        checkpoint_every=1,
+    )
+    values.update(overrides)
+    return TrainConfig(**values)
+
+
+PRESETS = {"default": default_config, "paper": paper_config, "smoke": smoke_config}
+
+
+def preset(name: str, **overrides: Any) -> TrainConfig:
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name](**overrides)

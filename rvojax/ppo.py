@@ -1,0 +1,657 @@
+"""Pure-functional PPO for the shared multi-robot policy (paper section V, SPEC section 6).
+
+Every robot of every environment is one agent of one shared policy. The pieces are pure
+functions over named dataclasses:
+
+- :func:`rollout`: ``lax.scan`` over time of the policy and ``vmap`` over environments,
+  storing a :class:`Transition` with ``(T, B, N)`` leading axes;
+- :func:`compute_gae`: advantages that bootstrap at truncation (time limit, or another
+  robot's collision ending the episode) and not at termination;
+- :func:`ppo_losses`: clipped surrogate, value loss, entropy, KL;
+- :func:`update`: either standard PPO (epochs x minibatches of the joint loss, KL early
+  stop) or the paper's two phases (up to 50 full-batch policy steps with KL early stop,
+  then 50 value steps, each with its own Adam and learning rate);
+- :func:`make_iteration` returns one jittable ``iteration(runner) -> (runner, metrics)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from rvojax.env import EnvParams, EnvState, NavigationEnv
+from rvojax.networks import (
+    ActorCritic,
+    NetworkConfig,
+    gaussian_entropy,
+    gaussian_log_prob,
+    init_params,
+    param_labels,
+)
+from rvojax.observation import Observation
+from rvojax.validation import check_choice, check_range
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyperparameters.
+
+    Attributes:
+      num_envs: environments stepped in parallel.
+      rollout_steps: steps per environment per iteration (``T``).
+      gamma: discount.
+      gae_lambda: GAE lambda.
+      clip_eps: surrogate clip range.
+      update_mode: ``"joint"`` (standard PPO: ``epochs`` passes of ``minibatches``
+        minibatches over the joint loss) or ``"paper"`` (the authors': full-batch policy
+        steps with KL early stop, then value steps, separate Adams).
+      epochs, minibatches: joint mode's passes and minibatches per pass.
+      policy_iterations, value_iterations: paper mode's ``K_iter`` and ``H_iter``.
+      actor_lr, critic_lr: Adam learning rates of the actor head (and log-std) and the
+        critic head.
+      encoder_lr: learning rate of a shared encoder in joint mode (paper mode updates it
+        in both phases, with each phase's rate).
+      anneal_lr: decay the learning rates linearly to 10% over ``total_iterations``.
+      total_iterations: the schedule length for ``anneal_lr``.
+      value_coef: weight of the value loss in joint mode.
+      entropy_coef: weight of the entropy bonus.
+      max_grad_norm: global gradient-norm clip (``None``: off).
+      target_kl: KL early-stop threshold (``None``: off); updates stop once the
+        approximate KL of an epoch (joint) or step (paper) exceeds ``1.5 * target_kl``.
+      normalize_advantages: per-minibatch advantage normalisation.
+      bootstrap_truncation: bootstrap from the final observation at truncation (the
+        authors' code does not).
+      reward_scale: rewards are multiplied by this before learning.
+    """
+
+    num_envs: int = 64
+    rollout_steps: int = 64
+    gamma: float = 0.99
+    gae_lambda: float = 0.97
+    clip_eps: float = 0.2
+    update_mode: str = "joint"
+    epochs: int = 4
+    minibatches: int = 4
+    policy_iterations: int = 50
+    value_iterations: int = 50
+    actor_lr: float = 3e-4
+    critic_lr: float = 1e-3
+    encoder_lr: float = 3e-4
+    anneal_lr: bool = False
+    total_iterations: int = 1000
+    value_coef: float = 0.5
+    entropy_coef: float = 0.0
+    max_grad_norm: float | None = 0.5
+    target_kl: float | None = 0.02
+    normalize_advantages: bool = True
+    bootstrap_truncation: bool = True
+    reward_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        o = "PPOConfig"
+        for name in (
+            "num_envs",
+            "rollout_steps",
+            "epochs",
+            "minibatches",
+            "policy_iterations",
+            "value_iterations",
+            "total_iterations",
+        ):
+            check_range(o, name, getattr(self, name), 1, 10**7, integer=True)
+        check_range(o, "gamma", self.gamma, 0.0, 1.0)
+        check_range(o, "gae_lambda", self.gae_lambda, 0.0, 1.0)
+        check_range(o, "clip_eps", self.clip_eps, 0.0, 10.0, low_open=True)
+        check_choice(o, "update_mode", self.update_mode, ("joint", "paper"))
+        for name in ("actor_lr", "critic_lr", "encoder_lr"):
+            check_range(o, name, getattr(self, name), 0.0, 1.0)
+        check_range(o, "value_coef", self.value_coef, 0.0)
+        check_range(o, "entropy_coef", self.entropy_coef, 0.0)
+        check_range(o, "reward_scale", self.reward_scale, 0.0, low_open=True)
+        if self.max_grad_norm is not None:
+            check_range(o, "max_grad_norm", self.max_grad_norm, 0.0, low_open=True)
+        if self.target_kl is not None:
+            check_range(o, "target_kl", self.target_kl, 0.0, low_open=True)
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> PPOConfig:
+        """The authors' settings (SPEC section 6 / paper Table II): full-batch, 450 steps
+        per robot per epoch, actor lr 4e-6, critic lr 5e-5, 50 + 50 iterations, KL 0.01,
+        no advantage normalisation, no truncation bootstrap, no gradient clipping."""
+        values = dict(
+            num_envs=1,
+            rollout_steps=450,
+            update_mode="paper",
+            actor_lr=4e-6,
+            critic_lr=5e-5,
+            encoder_lr=5e-5,
+            target_kl=0.01,
+            normalize_advantages=False,
+            bootstrap_truncation=False,
+            max_grad_norm=None,
+            gae_lambda=0.97,
+        )
+        values.update(overrides)
+        return cls(**values)
+
+
+@struct.dataclass
+class Transition:
+    """One rollout step of every robot; leading axes ``(B, N)`` (``(T, B, N)`` stacked).
+
+    Attributes:
+      obs: the observation acted on.
+      action: ``(..., 2)`` the sampled action.
+      log_prob: ``(...)`` its log-probability under the behaviour policy.
+      value: ``(...)`` the critic's value of ``obs``.
+      reward: ``(...)`` reward received (scaled).
+      terminated, truncated: ``(...)`` bool, from the environment.
+      acting: ``(...)`` bool, the robot was moving: a real learning sample.
+      final_obs: observation after the step before any auto-reset (truncation bootstrap).
+    """
+
+    obs: Observation
+    action: Array
+    log_prob: Array
+    value: Array
+    reward: Array
+    terminated: Array
+    truncated: Array
+    acting: Array
+    final_obs: Observation
+
+
+@struct.dataclass
+class EpisodeCounters:
+    """Outcomes of the episodes that ended during one iteration (summed over envs)."""
+
+    episodes: Array
+    successes: Array
+    collisions: Array
+    length_sum: Array
+
+
+@struct.dataclass
+class TrainState:
+    """Learner state: parameters and the optimiser states (one per Adam)."""
+
+    params: Any
+    opt_states: tuple[Any, ...]
+    iteration: Array
+
+
+@struct.dataclass
+class Runner:
+    """Everything one PPO iteration carries: learner, environments and PRNG key."""
+
+    train_state: TrainState
+    env_state: EnvState
+    obs: Observation
+    key: Array
+    env_steps: Array
+
+
+def _lr_schedule(lr: float, config: PPOConfig, steps_per_iteration: int) -> optax.Schedule | float:
+    if not config.anneal_lr:
+        return lr
+    total = config.total_iterations * steps_per_iteration
+    return optax.linear_schedule(lr, 0.1 * lr, total)
+
+
+def _adam(lr: Any, config: PPOConfig) -> optax.GradientTransformation:
+    clip = [optax.clip_by_global_norm(config.max_grad_norm)] if config.max_grad_norm else []
+    return optax.chain(*clip, optax.adam(lr, eps=1e-5))
+
+
+def make_optimizers(config: PPOConfig, params: Any) -> tuple[optax.GradientTransformation, ...]:
+    """The Adam optimisers of the chosen update mode.
+
+    Joint mode: one optimiser with a learning rate per parameter group (encoder, actor,
+    critic). Paper mode: an actor Adam over {encoder, actor} and a critic Adam over
+    {encoder, critic}, as the authors' two PyTorch optimisers over a shared encoder.
+    """
+    labels = param_labels(params)
+    if config.update_mode == "joint":
+        steps = config.epochs * config.minibatches
+        return (
+            optax.multi_transform(
+                {
+                    "actor": _adam(_lr_schedule(config.actor_lr, config, steps), config),
+                    "critic": _adam(_lr_schedule(config.critic_lr, config, steps), config),
+                    "encoder": _adam(_lr_schedule(config.encoder_lr, config, steps), config),
+                },
+                labels,
+            ),
+        )
+    actor_mask = jax.tree.map(lambda lab: lab in ("actor", "encoder"), labels)
+    critic_mask = jax.tree.map(lambda lab: lab in ("critic", "encoder"), labels)
+    actor_lr = _lr_schedule(config.actor_lr, config, config.policy_iterations)
+    critic_lr = _lr_schedule(config.critic_lr, config, config.value_iterations)
+    return (
+        optax.masked(_adam(actor_lr, config), actor_mask),
+        optax.masked(_adam(critic_lr, config), critic_mask),
+    )
+
+
+def init_train_state(config: PPOConfig, params: Any) -> TrainState:
+    optimizers = make_optimizers(config, params)
+    return TrainState(
+        params=params,
+        opt_states=tuple(tx.init(params) for tx in optimizers),
+        iteration=jnp.zeros((), jnp.int32),
+    )
+
+
+def sample_action(
+    network: ActorCritic, params: Any, obs: Observation, key: Array
+) -> tuple[Array, Array, Array]:
+    """Sample ``a ~ N(mean, exp(log_std))``; returns ``(action, log_prob, value)``."""
+    mean, log_std, value = network.apply(params, obs)
+    action = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    return action, gaussian_log_prob(action, mean, log_std), value
+
+
+def rollout(
+    env: NavigationEnv,
+    env_params: EnvParams,
+    network: ActorCritic,
+    params: Any,
+    env_state: EnvState,
+    obs: Observation,
+    key: Array,
+    num_steps: int,
+    reward_scale: float = 1.0,
+) -> tuple[EnvState, Observation, Transition, EpisodeCounters]:
+    """Run the stochastic policy for ``num_steps`` in every environment (auto-reset).
+
+    ``env_state``/``obs`` carry a leading env axis ``B``. Returns the final env state and
+    observation, the ``(T, B, N)`` transitions and the episode outcomes.
+    """
+    batch = env_state.step.shape[0]
+    step_fn = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+
+    def one_step(carry, step_key):
+        env_state, obs, counters = carry
+        k_act, k_env = jax.random.split(step_key)
+        action, log_prob, value = sample_action(network, params, obs, k_act)
+        next_obs, next_state, reward, terminated, truncated, info = step_fn(
+            jax.random.split(k_env, batch), env_state, action, env_params
+        )
+        done = info["episode_done"]
+        counters = EpisodeCounters(
+            episodes=counters.episodes + jnp.sum(done),
+            successes=counters.successes + jnp.sum(info["episode_success"]),
+            collisions=counters.collisions + jnp.sum(done & jnp.any(info["collided"], axis=-1)),
+            length_sum=counters.length_sum + jnp.sum(jnp.where(done, info["episode_length"], 0)),
+        )
+        transition = Transition(
+            obs=obs,
+            action=action,
+            log_prob=log_prob,
+            value=value,
+            reward=reward * reward_scale,
+            terminated=terminated,
+            truncated=truncated,
+            acting=info["acting"],
+            final_obs=info["final_observation"],
+        )
+        return (next_state, next_obs, counters), transition
+
+    zero = jnp.zeros((), jnp.int32)
+    counters = EpisodeCounters(zero, zero, zero, zero)
+    (env_state, obs, counters), transitions = jax.lax.scan(
+        one_step, (env_state, obs, counters), jax.random.split(key, num_steps)
+    )
+    return env_state, obs, transitions, counters
+
+
+def compute_gae(
+    reward: Array,
+    value: Array,
+    terminated: Array,
+    truncated: Array,
+    final_value: Array,
+    last_value: Array,
+    gamma: float,
+    gae_lambda: float,
+) -> tuple[Array, Array]:
+    """Generalised advantage estimation over a ``(T, ...)`` rollout.
+
+    At a terminated step the next value is 0; at a truncated step it is
+    ``final_value`` (the value of the observation before the reset); otherwise it is
+    the next step's ``value`` (``last_value`` after the last step). The recursion is cut
+    at both. Returns ``(advantages, returns)``, each ``(T, ...)``.
+    """
+    next_value = jnp.concatenate([value[1:], last_value[None]], axis=0)
+    next_value = jnp.where(truncated, final_value, next_value)
+    next_value = jnp.where(terminated, 0.0, next_value)
+    delta = reward + gamma * next_value - value
+    cut = terminated | truncated
+
+    def backward(advantage, xs):
+        delta_t, cut_t = xs
+        advantage = delta_t + gamma * gae_lambda * jnp.where(cut_t, 0.0, advantage)
+        return advantage, advantage
+
+    _, advantages = jax.lax.scan(backward, jnp.zeros_like(last_value), (delta, cut), reverse=True)
+    return advantages, advantages + value
+
+
+@struct.dataclass
+class Batch:
+    """Flat learning samples (leading axis = samples); ``weight`` is 1 for real samples."""
+
+    obs: Observation
+    action: Array
+    log_prob: Array
+    advantage: Array
+    target: Array
+    weight: Array
+
+
+def _masked_mean(x: Array, weight: Array) -> Array:
+    return jnp.sum(x * weight) / jnp.maximum(jnp.sum(weight), 1.0)
+
+
+def ppo_losses(
+    network: ActorCritic, params: Any, batch: Batch, config: PPOConfig
+) -> dict[str, Array]:
+    """Clipped surrogate, value loss, entropy and diagnostics on one batch.
+
+    Returns a dict with ``policy_loss``, ``value_loss``, ``entropy``, ``approx_kl``
+    (the unbiased ``(r - 1) - log r`` estimator) and ``clip_fraction``.
+    """
+    mean, log_std, value = network.apply(params, batch.obs)
+    log_prob = gaussian_log_prob(batch.action, mean, log_std)
+    log_ratio = log_prob - batch.log_prob
+    ratio = jnp.exp(log_ratio)
+    advantage = batch.advantage
+    if config.normalize_advantages:
+        mu = _masked_mean(advantage, batch.weight)
+        sigma = jnp.sqrt(_masked_mean((advantage - mu) ** 2, batch.weight))
+        advantage = (advantage - mu) / (sigma + 1e-8)
+    clipped = jnp.clip(ratio, 1.0 - config.clip_eps, 1.0 + config.clip_eps)
+    surrogate = jnp.minimum(ratio * advantage, clipped * advantage)
+    return {
+        "policy_loss": -_masked_mean(surrogate, batch.weight),
+        "value_loss": 0.5 * _masked_mean((value - batch.target) ** 2, batch.weight),
+        "entropy": gaussian_entropy(log_std),
+        "approx_kl": _masked_mean((ratio - 1.0) - log_ratio, batch.weight),
+        "clip_fraction": _masked_mean(
+            (jnp.abs(ratio - 1.0) > config.clip_eps).astype(jnp.float32), batch.weight
+        ),
+    }
+
+
+def _apply(tx: optax.GradientTransformation, grads: Any, opt_state: Any, params: Any):
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state
+
+
+def _joint_update(network, config, optimizers, train_state, batch, key):
+    (tx,) = optimizers
+    num = batch.weight.shape[0]
+    size = num // config.minibatches
+
+    def loss_fn(params, minibatch):
+        losses = ppo_losses(network, params, minibatch, config)
+        total = (
+            losses["policy_loss"]
+            + config.value_coef * losses["value_loss"]
+            - config.entropy_coef * losses["entropy"]
+        )
+        return total, losses
+
+    def minibatch_step(carry, minibatch):
+        params, opt_state = carry
+        grads, losses = jax.grad(loss_fn, has_aux=True)(params, minibatch)
+        params, opt_state = _apply(tx, grads, opt_state, params)
+        return (params, opt_state), losses
+
+    def epoch(carry, epoch_key):
+        params, opt_state, stopped, epochs_done = carry
+
+        def run(operand):
+            params, opt_state = operand
+            order = jax.random.permutation(epoch_key, num)[: size * config.minibatches]
+            shuffled = jax.tree.map(
+                lambda x: x[order].reshape((config.minibatches, size, *x.shape[1:])), batch
+            )
+            (params, opt_state), losses = jax.lax.scan(
+                minibatch_step, (params, opt_state), shuffled
+            )
+            return params, opt_state, jax.tree.map(jnp.mean, losses)
+
+        def skip(operand):
+            params, opt_state = operand
+            zeros = {
+                k: jnp.zeros(())
+                for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
+            }
+            return params, opt_state, zeros
+
+        params, opt_state, losses = jax.lax.cond(stopped, skip, run, (params, opt_state))
+        too_far = (
+            losses["approx_kl"] > 1.5 * config.target_kl
+            if config.target_kl is not None
+            else jnp.array(False)
+        )
+        epochs_done = epochs_done + (~stopped).astype(jnp.int32)
+        return (params, opt_state, stopped | too_far, epochs_done), (losses, ~stopped)
+
+    init = (
+        train_state.params,
+        train_state.opt_states[0],
+        jnp.array(False),
+        jnp.zeros((), jnp.int32),
+    )
+    (params, opt_state, _, epochs_done), (losses, ran) = jax.lax.scan(
+        epoch, init, jax.random.split(key, config.epochs)
+    )
+    weights = ran.astype(jnp.float32)
+    metrics = jax.tree.map(lambda x: jnp.sum(x * weights) / jnp.maximum(weights.sum(), 1.0), losses)
+    metrics["update_epochs"] = epochs_done
+    return train_state.replace(params=params, opt_states=(opt_state,)), metrics
+
+
+def _paper_update(network, config, optimizers, train_state, batch, key):
+    del key  # full-batch: no shuffling
+    actor_tx, critic_tx = optimizers
+    actor_state, critic_state = train_state.opt_states
+
+    def policy_loss(params):
+        losses = ppo_losses(network, params, batch, config)
+        return losses["policy_loss"] - config.entropy_coef * losses["entropy"], losses
+
+    def value_loss(params):
+        losses = ppo_losses(network, params, batch, config)
+        return losses["value_loss"], losses
+
+    def policy_cond(carry):
+        _, _, i, kl_exceeded, _ = carry
+        return (i < config.policy_iterations) & ~kl_exceeded
+
+    def policy_body(carry):
+        params, opt_state, i, _, _ = carry
+        grads, losses = jax.grad(policy_loss, has_aux=True)(params)
+        # Spinning-up style: stop before stepping once the policy has moved too far.
+        exceeded = (
+            losses["approx_kl"] > 1.5 * config.target_kl
+            if config.target_kl is not None
+            else jnp.array(False)
+        )
+        new_params, new_state = _apply(actor_tx, grads, opt_state, params)
+        params = jax.tree.map(lambda a, b: jnp.where(exceeded, a, b), params, new_params)
+        opt_state = jax.tree.map(lambda a, b: jnp.where(exceeded, a, b), opt_state, new_state)
+        return params, opt_state, i + (~exceeded).astype(jnp.int32), exceeded, losses
+
+    first = ppo_losses(network, train_state.params, batch, config)
+    params, actor_state, policy_steps, _, last = jax.lax.while_loop(
+        policy_cond,
+        policy_body,
+        (train_state.params, actor_state, jnp.zeros((), jnp.int32), jnp.array(False), first),
+    )
+
+    def value_body(_, carry):
+        params, opt_state = carry
+        grads, _ = jax.grad(value_loss, has_aux=True)(params)
+        return _apply(critic_tx, grads, opt_state, params)
+
+    params, critic_state = jax.lax.fori_loop(
+        0, config.value_iterations, value_body, (params, critic_state)
+    )
+    metrics = dict(last)
+    metrics["update_epochs"] = policy_steps
+    return train_state.replace(params=params, opt_states=(actor_state, critic_state)), metrics
+
+
+def update(
+    network: ActorCritic,
+    config: PPOConfig,
+    optimizers: tuple[optax.GradientTransformation, ...],
+    train_state: TrainState,
+    batch: Batch,
+    key: Array,
+) -> tuple[TrainState, dict[str, Array]]:
+    """One PPO update on a flat :class:`Batch` (mode from ``config.update_mode``)."""
+    if config.update_mode == "joint":
+        new_state, metrics = _joint_update(network, config, optimizers, train_state, batch, key)
+    else:
+        new_state, metrics = _paper_update(network, config, optimizers, train_state, batch, key)
+    return new_state.replace(iteration=train_state.iteration + 1), metrics
+
+
+def make_batch(
+    network: ActorCritic,
+    params: Any,
+    transitions: Transition,
+    last_obs: Observation,
+    config: PPOConfig,
+) -> Batch:
+    """GAE over a ``(T, B, N)`` rollout, flattened to learning samples."""
+    _, _, last_value = network.apply(params, last_obs)
+    if config.bootstrap_truncation:
+        _, _, final_value = network.apply(params, transitions.final_obs)
+    else:
+        final_value = jnp.zeros_like(transitions.value)
+    truncated = (
+        transitions.truncated
+        if config.bootstrap_truncation
+        else jnp.zeros_like(transitions.truncated)
+    )
+    # Without bootstrapping, a truncated step is treated like a terminal one (the
+    # authors' behaviour): cut the recursion, next value 0.
+    terminated = transitions.terminated | (transitions.truncated & ~config.bootstrap_truncation)
+    advantages, targets = compute_gae(
+        transitions.reward,
+        transitions.value,
+        terminated,
+        truncated,
+        final_value,
+        last_value,
+        config.gamma,
+        config.gae_lambda,
+    )
+
+    def flat(x: Array) -> Array:
+        return x.reshape((-1, *x.shape[3:]))
+
+    return Batch(
+        obs=jax.tree.map(flat, transitions.obs),
+        action=flat(transitions.action),
+        log_prob=flat(transitions.log_prob),
+        advantage=flat(advantages),
+        target=flat(targets),
+        weight=flat(transitions.acting).astype(jnp.float32),
+    )
+
+
+def make_iteration(
+    env: NavigationEnv,
+    env_params: EnvParams,
+    network_config: NetworkConfig,
+    config: PPOConfig,
+):
+    """``iteration(runner) -> (runner, metrics)``: one rollout and one update, jittable.
+
+    ``metrics`` holds losses, episode outcomes (``episodes``, ``successes``,
+    ``collisions``, ``length_sum``) and ``mean_reward`` per acting robot-step.
+    """
+    network = ActorCritic(network_config)
+
+    def iteration(runner: Runner) -> tuple[Runner, dict[str, Array]]:
+        train_state = runner.train_state
+        optimizers = make_optimizers(config, train_state.params)
+        key, k_roll, k_update = jax.random.split(runner.key, 3)
+        env_state, obs, transitions, counters = rollout(
+            env,
+            env_params,
+            network,
+            train_state.params,
+            runner.env_state,
+            runner.obs,
+            k_roll,
+            config.rollout_steps,
+            config.reward_scale,
+        )
+        batch = make_batch(network, train_state.params, transitions, obs, config)
+        train_state, metrics = update(network, config, optimizers, train_state, batch, k_update)
+        acting = transitions.acting.astype(jnp.float32)
+        metrics.update(
+            episodes=counters.episodes,
+            successes=counters.successes,
+            collisions=counters.collisions,
+            length_sum=counters.length_sum,
+            mean_reward=jnp.sum(transitions.reward * acting)
+            / jnp.maximum(acting.sum(), 1.0)
+            / config.reward_scale,
+            samples=acting.sum(),
+        )
+        steps = runner.env_steps + config.rollout_steps * env_state.step.shape[0]
+        return Runner(train_state, env_state, obs, key, steps), metrics
+
+    return iteration
+
+
+def init_runner(
+    env: NavigationEnv,
+    env_params: EnvParams,
+    config: PPOConfig,
+    train_state: TrainState,
+    key: Array,
+    env_steps: Array | int = 0,
+) -> Runner:
+    """Fresh environments (``config.num_envs`` of them) around an existing learner."""
+    k_reset, key = jax.random.split(key)
+    obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(
+        jax.random.split(k_reset, config.num_envs), env_params
+    )
+    return Runner(train_state, env_state, obs, key, jnp.asarray(env_steps, jnp.int32))
+
+
+def make_train(
+    env: NavigationEnv,
+    env_params: EnvParams,
+    network_config: NetworkConfig,
+    config: PPOConfig,
+    num_iterations: int,
+):
+    """purejaxrl-style whole run: ``train(key) -> (runner, metrics)`` with metrics
+    stacked over ``num_iterations``. Jittable and vmappable over keys (many seeds in one
+    compile)."""
+    iteration = make_iteration(env, env_params, network_config, config)
+
+    def train(key: Array) -> tuple[Runner, dict[str, Array]]:
+        k_init, k_run = jax.random.split(key)
+        params = init_params(network_config, k_init, env.kappa)
+        runner = init_runner(env, env_params, config, init_train_state(config, params), k_run)
+        return jax.lax.scan(lambda r, _: iteration(r), runner, None, length=num_iterations)
+
+    return train

@@ -1,0 +1,117 @@
+"""Round-trip frozen config dataclasses through plain JSON-able dicts.
+
+Used to store the full configuration next to every checkpoint and exported policy, and
+to detect a checkpoint written by an incompatible configuration: unknown or missing
+fields raise :class:`~rvojax.validation.ConfigError` naming the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import types
+import typing
+from typing import Any, TypeVar
+
+import numpy as np
+
+from rvojax.validation import ConfigError
+
+T = TypeVar("T")
+
+
+def to_dict(config: Any) -> Any:
+    """A dataclass (nested, with tuples) as plain dicts, lists and scalars."""
+    if dataclasses.is_dataclass(config) and not isinstance(config, type):
+        return {f.name: to_dict(getattr(config, f.name)) for f in dataclasses.fields(config)}
+    if isinstance(config, (tuple, list)):
+        return [to_dict(x) for x in config]
+    if isinstance(config, np.generic):
+        return config.item()
+    if hasattr(config, "shape") and getattr(config, "shape", None) == ():
+        return np.asarray(config).item()
+    return config
+
+
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _decode(tp: Any, value: Any, where: str) -> Any:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        options = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None:
+            return None
+        return _decode(options[0], value, where) if len(options) == 1 else value
+    if dataclasses.is_dataclass(tp):
+        return from_dict(tp, value, where)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where} must be a list, got {value!r}")
+        args = typing.get_args(tp)
+        item = args[0] if args else Any
+        return tuple(_decode(item, v, f"{where}[{i}]") for i, v in enumerate(value))
+    if tp is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value
+
+
+def from_dict(cls: type[T], data: Any, where: str | None = None) -> T:
+    """Rebuild ``cls`` from :func:`to_dict` output, validating field names."""
+    where = where or cls.__name__
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where} must be a mapping, got {type(data).__name__}")
+    hints = _hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"{where}: unknown field(s) {unknown}; known fields: {sorted(names)}")
+    kwargs = {name: _decode(hints[name], value, f"{where}.{name}") for name, value in data.items()}
+    return cls(**kwargs)
+
+
+def replace_path(config: T, path: str, value: Any) -> T:
+    """``config`` with the dotted field ``path`` (e.g. ``"ppo.actor_lr"``) set to ``value``
+    (a string is parsed to the field's type)."""
+    head, _, rest = path.partition(".")
+    names = {f.name for f in dataclasses.fields(config)}
+    if head not in names:
+        raise ConfigError(f"{type(config).__name__} has no field {head!r}; fields: {sorted(names)}")
+    if rest:
+        return dataclasses.replace(
+            config, **{head: replace_path(getattr(config, head), rest, value)}
+        )
+    tp = _hints(type(config))[head]
+    if isinstance(value, str):
+        value = _parse(tp, value, f"{type(config).__name__}.{head}")
+    return dataclasses.replace(config, **{head: value})
+
+
+def _parse(tp: Any, text: str, where: str) -> Any:
+    import json
+
+    origin = typing.get_origin(tp)
+    options = (
+        [a for a in typing.get_args(tp) if a is not type(None)]
+        if origin in (typing.Union, types.UnionType)
+        else [tp]
+    )
+    if text.lower() in ("none", "null") and len(options) < len(typing.get_args(tp) or [tp]):
+        return None
+    base = options[0]
+    try:
+        if base is bool:
+            if text.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(text)
+            return text.lower() in ("true", "1")
+        if base is int:
+            return int(text)
+        if base is float:
+            return float(text)
+        if base is str:
+            return text
+        return _decode(base, json.loads(text), where)
+    except (ValueError, TypeError) as error:
+        raise ConfigError(f"{where}: cannot parse {text!r} as {base}") from error
