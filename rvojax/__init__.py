@@ -15,6 +15,16 @@ from rvojax.validation import ConfigError
 
 __version__ = "0.1.0"
 
+
+def __getattr__(name: str):
+    # The learning stack (flax, optax) loads only when a policy is asked for.
+    if name == "load_policy":
+        from rvojax.checkpoint import load_policy
+
+        return load_policy
+    raise AttributeError(f"module 'rvojax' has no attribute {name!r}")
+
+
 __all__ = [
     "CircleScenario",
     "ConfigError",
@@ -27,5 +37,6 @@ __all__ = [
     "Observation",
     "RandomScenario",
     "RewardParams",
+    "load_policy",
     "make_scenario",
 ]

@@ -75,6 +75,10 @@ class EnvParams:
       goal_tolerance: a robot within this distance of its goal has arrived (m).
       max_steps: episode step limit (150 train, 300 evaluation).
       reset_on_collision: end the episode at the first collision.
+      remove_collided: robots that collide leave the world (they vanish from the others'
+        observations and collision checks) instead of staying as static obstacles. With
+        ``reset_on_collision=False`` this gives each robot its own episode, unaffected by
+        other robots' crashes (an rvojax training option; the authors reset instead).
       disc_horizon: expected collision times at or beyond this count as none, for discs
         and robots (s).
       segment_horizon: the same for line segments (s).
@@ -98,6 +102,7 @@ class EnvParams:
     goal_tolerance: float = 0.1
     max_steps: int = 150
     reset_on_collision: bool = True
+    remove_collided: bool = False
     disc_horizon: float = 5.0
     segment_horizon: float = 1.0
     inverse_time_offset: float = 0.2
@@ -184,20 +189,25 @@ class EnvState:
         """``(N,)`` robots that no longer move (arrived or collided)."""
         return self.arrived | self.collided
 
+    def present(self, params: EnvParams) -> Array:
+        """``(N,)`` robots that physically exist: active, and not removed after a collision
+        when ``params.remove_collided``."""
+        return self.active & ~(self.collided & params.remove_collided)
+
     @property
     def moving(self) -> Array:
         """``(N,)`` active robots still navigating: the agents that act next step."""
         return self.active & ~self.arrived & ~self.collided
 
 
-def collision_flags(state: EnvState, margin: float | Array) -> Array:
-    """``(N,)`` bool: each active robot's body inflated by ``margin`` touches another
-    active robot's body, a static disc or a line segment."""
+def collision_flags(state: EnvState, margin: float | Array, present: Array) -> Array:
+    """``(N,)`` bool: each present robot's body inflated by ``margin`` touches another
+    present robot's body, a static disc or a line segment."""
     p, r = state.position, state.radius
     n = p.shape[0]
     gap = geo.norm(p[None, :, :] - p[:, None, :])
     limit = r[:, None] + margin + r[None, :]
-    others = state.active[None, :] & ~jnp.eye(n, dtype=bool)
+    others = present[None, :] & ~jnp.eye(n, dtype=bool)
     robot_hit = jnp.any(others & (gap <= limit), axis=1)
     disc_gap = geo.norm(state.disc_position[None, :, :] - p[:, None, :])
     disc_limit = r[:, None] + margin + state.disc_radius[None, :]
@@ -206,7 +216,7 @@ def collision_flags(state: EnvState, margin: float | Array) -> Array:
         p[:, None, :], state.segment[None, :, 0, :], state.segment[None, :, 1, :]
     )
     seg_hit = jnp.any(state.segment_mask[None, :] & (seg_gap <= (r + margin)[:, None]), axis=1)
-    return state.active & (robot_hit | disc_hit | seg_hit)
+    return present & (robot_hit | disc_hit | seg_hit)
 
 
 class NavigationEnv:
@@ -265,7 +275,7 @@ class NavigationEnv:
             state.command,
             state.goal,
             state.radius,
-            state.active,
+            state.present(params),
             state.stopped,
             state.segment,
             state.segment_mask,
@@ -346,7 +356,7 @@ class NavigationEnv:
             state.velocity,
             command,
             state.radius,
-            state.active,
+            state.present(params),
             state.stopped,
             state.segment,
             state.segment_mask,
@@ -383,7 +393,9 @@ class NavigationEnv:
             step=state.step + 1,
         )
 
-        collided_now = acting & collision_flags(moved, params.collision_margin)
+        collided_now = acting & collision_flags(
+            moved, params.collision_margin, state.present(params)
+        )
         reached = geo.norm(moved.goal - moved.position) <= params.goal_tolerance
         arrived_now = acting & reached & ~collided_now
         # A robot that stops this step is a static obstacle from now on: zero velocity, so

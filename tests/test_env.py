@@ -215,7 +215,7 @@ def test_collision_rules_train_vs_evaluation(scene, position, discs, segments, t
         assert bool(info["collided_now"][0]) == hit
         assert bool(terminated[0]) == hit and not truncated[0]
         margin = params.collision_margin
-        assert bool(np.asarray(collision_flags(state, margin))[0]) == hit
+        assert bool(np.asarray(collision_flags(state, margin, state.active))[0]) == hit
 
 
 def test_reset_on_collision_truncates_the_others(scene):

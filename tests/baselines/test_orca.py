@@ -492,6 +492,8 @@ def test_params_validation():
         NHOrcaController(tracking_error=0.0)
     with pytest.raises(ConfigError, match="polygon_vertices"):
         NHOrcaController(polygon_vertices=0)
+    with pytest.raises(ConfigError, match="arrival_time"):
+        NHOrcaController(arrival_time=-1.0)
 
 
 # ------------------------------------------------------------------ NH-ORCA bound
@@ -609,12 +611,11 @@ def test_controllers_solve_the_six_robot_circle(controller):
 
 @pytest.mark.parametrize("controller", [OrcaController(), NHOrcaController()], ids=lambda c: c.name)
 def test_controllers_batched_in_the_corridor(controller):
-    """vmap over environments inside jit, with the corridor's segment walls."""
-    env = NavigationEnv(CorridorScenario(num_robots=8))
+    """Whole episodes, vmapped over environments inside jit, between segment walls."""
+    env = NavigationEnv(CorridorScenario(num_robots=6))
     params = EnvParams.evaluation()
-    keys = jax.random.split(jax.random.PRNGKey(1), 3)
-    _, state = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
-    obs = jax.vmap(env.observe, in_axes=(0, None))(state, params)
-    action = jax.jit(jax.vmap(controller, in_axes=(0, 0, 0, None)))(keys, obs, state, params)
-    assert action.shape == (3, 8, 2)
-    assert np.all(np.isfinite(np.asarray(action)))
+    episodes = jax.jit(lambda keys: run_episodes(env, params, controller, keys)[0])
+    stats = episodes(jax.random.split(jax.random.PRNGKey(1), 2))
+    # Measured: both succeed (orca in 89 steps, nh-orca in 68).
+    assert np.all(np.asarray(stats.success)), controller.name
+    assert np.all(np.isfinite(np.asarray(stats.mean_speed)))
