@@ -26,7 +26,9 @@ class StageConfig:
     """One curriculum stage.
 
     Attributes:
-      num_robots: robots per training episode.
+      num_robots: robots per training episode (the maximum, with ``min_robots``).
+      min_robots: if set, each episode's robot count is drawn from
+        ``[min_robots, num_robots]`` (circle episodes).
       iterations: PPO iterations in this stage.
       circle_radius: radius of the training circle (m).
       random_rotation: rotate the ring randomly at each reset (the authors never
@@ -35,22 +37,41 @@ class StageConfig:
       random_fraction: probability that an episode is drawn from the random scenario
         instead of the circle (0: circle only, as in the paper).
       random_size: side of the random scenario's square (m).
+      num_envs: environments in this stage (None: ``PPOConfig.num_envs``); e.g. more
+        environments, hence larger and less noisy batches, once the crowd is large.
+      lr_scale: multiplies every learning rate during this stage (fine-tuning).
     """
 
     num_robots: int = 10
     iterations: int = 100
+    min_robots: int | None = None
     circle_radius: float = 4.0
     random_rotation: bool = True
     position_jitter: float = 0.0
     random_fraction: float = 0.0
     random_size: float = 10.0
+    num_envs: int | None = None
+    lr_scale: float = 1.0
 
     def __post_init__(self) -> None:
         check_range("StageConfig", "num_robots", self.num_robots, 1, 256, integer=True)
+        if self.num_envs is not None:
+            check_range("StageConfig", "num_envs", self.num_envs, 1, 10**6, integer=True)
+        check_range("StageConfig", "lr_scale", self.lr_scale, 0.0, 100.0, low_open=True)
         check_range("StageConfig", "iterations", self.iterations, 0, 10**7, integer=True)
         check_range("StageConfig", "random_fraction", self.random_fraction, 0.0, 1.0)
         # Building the scenario validates its geometry at construction time.
         self.scenario()
+
+    def ppo(self, base: PPOConfig) -> PPOConfig:
+        """The PPO settings of this stage: ``base`` with this stage's overrides."""
+        return dataclasses.replace(
+            base,
+            num_envs=self.num_envs or base.num_envs,
+            actor_lr=base.actor_lr * self.lr_scale,
+            critic_lr=base.critic_lr * self.lr_scale,
+            encoder_lr=base.encoder_lr * self.lr_scale,
+        )
 
     def scenario(self) -> Scenario:
         circle = CircleScenario(
@@ -58,6 +79,7 @@ class StageConfig:
             radius=self.circle_radius,
             random_rotation=self.random_rotation,
             position_jitter=self.position_jitter,
+            min_robots=self.min_robots,
         )
         if self.random_fraction <= 0.0:
             return circle

@@ -159,6 +159,9 @@ class CircleScenario:
       random_rotation: rotate the whole ring by a uniform random angle at each reset
         (the authors never re-randomise starts; rvojax training turns this on).
       position_jitter: uniform start and goal noise per axis (m), for training diversity.
+      min_robots: if set, each reset draws the robot count uniformly from
+        ``[min_robots, num_robots]`` and spaces that many evenly on the ring (the other
+        slots stay inactive), so one compiled program trains on a range of crowd sizes.
       slots: robot slots (>= num_robots; default num_robots).
     """
 
@@ -167,6 +170,7 @@ class CircleScenario:
     body_radius: float = 0.2
     random_rotation: bool = False
     position_jitter: float = 0.0
+    min_robots: int | None = None
     slots: int | None = None
 
     def __post_init__(self) -> None:
@@ -175,6 +179,8 @@ class CircleScenario:
         check_range(owner, "radius", self.radius, 0.0, low_open=True)
         check_range(owner, "body_radius", self.body_radius, 0.0, low_open=True)
         check_range(owner, "position_jitter", self.position_jitter, 0.0)
+        if self.min_robots is not None:
+            check_range(owner, "min_robots", self.min_robots, 1, self.num_robots, integer=True)
         if self.num_robots > 1:
             gap = 2.0 * self.radius * math.sin(math.pi / self.num_robots)
             worst = gap - 2.0 * math.sqrt(2.0) * self.position_jitter
@@ -199,10 +205,15 @@ class CircleScenario:
         return 0
 
     def __call__(self, key: Array) -> Layout:
-        k_rot, k_head, k_jit = jax.random.split(key, 3)
+        k_rot, k_head, k_jit, k_count = jax.random.split(key, 4)
         n = self.num_robots
+        count = (
+            n
+            if self.min_robots is None
+            else jax.random.randint(k_count, (), self.min_robots, n + 1)
+        )
         offset = jax.random.uniform(k_rot, (), maxval=2 * jnp.pi) if self.random_rotation else 0.0
-        angle = offset + 2.0 * jnp.pi * jnp.arange(n) / n
+        angle = offset + 2.0 * jnp.pi * jnp.arange(n) / count
         start = self.radius * jnp.stack([jnp.cos(angle), jnp.sin(angle)], -1)
         goal = -start
         if self.position_jitter > 0:
@@ -210,8 +221,18 @@ class CircleScenario:
                 k_jit, (2, n, 2), minval=-self.position_jitter, maxval=self.position_jitter
             )
             start, goal = start + noise[0], goal + noise[1]
-        return make_layout(
+        layout = make_layout(
             start, goal, _random_headings(k_head, n), self.body_radius, self.num_slots
+        )
+        if self.min_robots is None:
+            return layout
+        # Robots beyond the drawn count are parked like padding slots.
+        used = jnp.arange(layout.num_slots) < count
+        park = _parking(0, layout.num_slots)
+        return layout.replace(
+            start=jnp.where(used[:, None], layout.start, park),
+            goal=jnp.where(used[:, None], layout.goal, park),
+            active=layout.active & used,
         )
 
 

@@ -261,12 +261,13 @@ def train(
     try:
         for stage_index in range(start_stage, len(config.stages)):
             stage = config.stages[stage_index]
+            stage_ppo = stage.ppo(config.ppo)
             env = NavigationEnv(stage.scenario(), config.kappa)
-            iteration_fn = jax.jit(make_iteration(env, config.env, config.network, config.ppo))
+            iteration_fn = jax.jit(make_iteration(env, config.env, config.network, stage_ppo))
             runner = init_runner(
                 env,
                 config.env,
-                config.ppo,
+                stage_ppo,
                 train_state,
                 jax.random.fold_in(root_key, stage_index),
                 env_steps,
@@ -293,7 +294,7 @@ def train(
                         f"stopping. The last good checkpoint in {checkpoints} is kept."
                     )
                 entry = _iteration_record(metrics, stage_index, stage.num_robots)
-                robot_steps = config.ppo.num_envs * config.ppo.rollout_steps * stage.num_robots
+                robot_steps = stage_ppo.num_envs * stage_ppo.rollout_steps * stage.num_robots
                 entry.update(
                     iteration=iteration_count,
                     wall_s=round(time.perf_counter() - wall_start, 3),
@@ -407,7 +408,7 @@ def _previous_stage_template(config: TrainConfig, stage_index: int, train_state)
     """A Runner shaped like the one saved at the end of stage ``stage_index - 1``."""
     prev = config.stages[max(stage_index - 1, 0)]
     env = NavigationEnv(prev.scenario(), config.kappa)
-    return init_runner(env, config.env, config.ppo, train_state, jax.random.key(0))
+    return init_runner(env, config.env, prev.ppo(config.ppo), train_state, jax.random.key(0))
 
 
 def policy_from_params(config: TrainConfig, params: Any, name: str = "trained") -> Policy:

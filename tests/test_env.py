@@ -541,3 +541,25 @@ def test_bad_env_construction():
     with pytest.raises(ConfigError, match="EnvParams"):
         ENV.check_params({"dt": 0.1})
     ENV.check_params(TRAIN)
+
+
+def test_remove_collided_takes_wrecks_out_of_the_world(scene):
+    # Robots 0 and 1 collide; robot 2 sits 1 m from the wreck, inside sensing range.
+    state = scene([[0.0, 0.0], [0.45, 0.0], [0.2, 1.0]], goal=[[0, -5], [0, -5], [5, 5]])
+    keep = EnvParams.train(reset_on_collision=False)
+    remove = EnvParams.train(reset_on_collision=False, remove_collided=True)
+    obs_keep, new_keep, *_ = step_env(state, params=keep)
+    obs_rm, new_rm, *_, info = step_env(state, params=remove)
+    assert new_rm.collided[:2].all() and info["collided_now"][:2].all()
+    # Kept as static obstacles: robot 2 sees both wrecks; removed: it sees nobody.
+    assert obs_keep.neighbour_mask[2].sum() == 2
+    assert obs_rm.neighbour_mask[2].sum() == 0
+    np.testing.assert_array_equal(np.asarray(new_rm.present(remove)), [False, False, True, False])
+    # A robot driven through the removed wreck does not collide with it.
+    position = np.array(new_rm.position)
+    position[2] = [0.0, 0.3]  # overlapping wreck 0
+    wreck = jax.tree.map(jnp.asarray, new_rm).replace(position=jnp.asarray(position))
+    *_, terminated, _, info = step_env(wreck, params=remove)
+    assert not info["collided_now"][2]
+    *_, info = step_env(wreck, params=keep)
+    assert info["collided_now"][2]

@@ -306,3 +306,23 @@ def test_layout_start_touching_obstacle_raises():
     LayoutScenario(
         start=[[0.0, 1.0]], goal=[[3.0, 1.0]], segments=[[[-1, 0], [1, 0]]], discs=[[0, -1, 0.2]]
     )
+
+
+def test_circle_min_robots_draws_a_range_of_crowd_sizes():
+    scenario = CircleScenario(num_robots=12, min_robots=6, random_rotation=True)
+    counts = set()
+    for i in range(40):
+        layout = scenario(jax.random.key(i))
+        k = int(layout.active.sum())
+        counts.add(k)
+        start = np.asarray(layout.start[:k])
+        # The k active robots are evenly spaced on the ring and head for antipodes.
+        np.testing.assert_allclose(np.linalg.norm(start, axis=1), 4.0, atol=1e-5)
+        angles = np.sort(np.mod(np.arctan2(start[:, 1], start[:, 0]), 2 * np.pi))
+        gaps = np.diff(np.concatenate([angles, angles[:1] + 2 * np.pi]))
+        np.testing.assert_allclose(gaps, 2 * np.pi / k, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(layout.goal[:k]), -start, atol=1e-5)
+        assert np.all(np.asarray(layout.start[k:]) > 1e3)  # parked
+    assert min(counts) == 6 and max(counts) == 12 and len(counts) >= 5
+    with pytest.raises(ConfigError, match="min_robots"):
+        CircleScenario(num_robots=5, min_robots=6)
