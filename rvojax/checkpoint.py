@@ -51,11 +51,15 @@ class CheckpointError(RuntimeError):
 # ----------------------------------------------------------------------------- policies
 
 
+def _named_leaves(tree: Any) -> dict[str, Any]:
+    return {
+        "/".join(str(getattr(p, "key", p)) for p in path): leaf
+        for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]
+    }
+
+
 def _flatten(tree: Any) -> dict[str, np.ndarray]:
-    flat = {}
-    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
-        flat["/".join(str(getattr(p, "key", p)) for p in path)] = np.asarray(leaf)
-    return flat
+    return {name: np.asarray(leaf) for name, leaf in _named_leaves(tree).items()}
 
 
 def _unflatten(flat: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -134,8 +138,10 @@ def read_policy(path_or_name: str | os.PathLike) -> tuple[Any, TrainConfig, dict
 def check_params_match(params: Any, config: TrainConfig, where: str) -> None:
     """Raise :class:`CheckpointError` unless ``params`` fit ``config.network``."""
     expected = jax.eval_shape(lambda: init_params(config.network, jax.random.key(0), config.kappa))
-    want = {k: v.shape for k, v in _flatten(expected).items()}
-    got = {k: np.shape(v) for k, v in _flatten(params).items()}
+    # Shapes straight from the ShapeDtypeStructs (np.asarray would wrap each in a 0-d
+    # object array, of shape ()).
+    want = {k: tuple(v.shape) for k, v in _named_leaves(expected).items()}
+    got = {k: tuple(np.shape(v)) for k, v in _named_leaves(params).items()}
     if want != got:
         missing = sorted(set(want) - set(got))
         extra = sorted(set(got) - set(want))
@@ -237,12 +243,14 @@ def _from_storable(template: Any, storable: dict[str, Any]) -> Any:
         value = storable.get(f"{index:05d}")
         if value is None:
             restored.append(leaf)
-        elif jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key):
-            restored.append(
-                jax.random.wrap_key_data(jnp.asarray(value), impl=jax.random.key_impl(leaf))
-            )
-        else:
-            restored.append(jnp.asarray(value))
+            continue
+        # Through NumPy: orbax returns arrays committed to a device, and committed inputs
+        # change jit's cache key and lowering, so the resumed run would recompile every
+        # program (twice per stage) instead of reusing the fresh run's.
+        value = jnp.asarray(np.asarray(value))
+        if jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+            value = jax.random.wrap_key_data(value, impl=jax.random.key_impl(leaf))
+        restored.append(value)
     return jax.tree.unflatten(treedef, restored)
 
 

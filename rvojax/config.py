@@ -17,8 +17,9 @@ from typing import Any
 from rvojax.env import EnvParams
 from rvojax.networks import NetworkConfig
 from rvojax.ppo import PPOConfig
+from rvojax.reward import RewardParams
 from rvojax.scenarios import CircleScenario, MixtureScenario, RandomScenario, Scenario
-from rvojax.validation import ConfigError, check_choice, check_range
+from rvojax.validation import ConfigError, check_choice, check_range, is_concrete_number
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,6 +112,11 @@ class ValidationConfig:
         check_range("ValidationConfig", "every", self.every, 0, 10**7, integer=True)
         check_range("ValidationConfig", "episodes", self.episodes, 1, 10**6, integer=True)
         check_choice("ValidationConfig", "scenario", self.scenario, ("circle", "random"))
+        check_range("ValidationConfig", "seed", self.seed, 0, 2**32 - 1, integer=True)
+        if not all(is_concrete_number(r) for r in self.robots):
+            raise ConfigError(f"ValidationConfig.robots must be robot numbers, got {self.robots!r}")
+        for r in self.robots:
+            check_range("ValidationConfig", "robots", r, 1, 256, integer=True)
         object.__setattr__(self, "robots", tuple(int(r) for r in self.robots))
         if not self.robots:
             raise ConfigError("ValidationConfig.robots must not be empty")
@@ -148,6 +154,8 @@ class TrainConfig:
         object.__setattr__(self, "stages", tuple(self.stages))
         if not self.stages:
             raise ConfigError("TrainConfig.stages must not be empty")
+        # jax.random.key folds seeds modulo 2**32: larger ones would alias smaller ones.
+        check_range("TrainConfig", "seed", self.seed, 0, 2**32 - 1, integer=True)
         check_range("TrainConfig", "kappa", self.kappa, 1, 64, integer=True)
         check_range(
             "TrainConfig", "checkpoint_every", self.checkpoint_every, 1, 10**7, integer=True
@@ -161,26 +169,44 @@ class TrainConfig:
 
 
 def default_config(**overrides: Any) -> TrainConfig:
-    """rvojax's fast preset (what ``python train.py`` runs)."""
+    """rvojax's fast preset (what ``python train.py`` runs).
+
+    Differs from the authors' setting (:func:`paper_config`) where it measurably trains
+    faster or better on a CPU (README "Deviations"): many small PPO iterations (8 envs x
+    64 steps) at a higher, annealed learning rate; a smaller network (GRU 64, MLPs
+    128x128); collided robots are removed from the episode with a -10 reward instead of
+    restarting the whole episode; random scenario rotation; a third stage with 10-20
+    robots.
+    """
+    stages = (
+        StageConfig(num_robots=4, iterations=300),
+        StageConfig(num_robots=10, iterations=900),
+        StageConfig(num_robots=20, min_robots=10, iterations=1600),
+    )
     ppo = PPOConfig(
-        num_envs=64,
+        num_envs=8,
         rollout_steps=64,
         epochs=4,
         minibatches=4,
-        actor_lr=3e-4,
+        actor_lr=1e-3,
         critic_lr=1e-3,
-        encoder_lr=3e-4,
+        encoder_lr=1e-3,
+        anneal_lr=True,
+        total_iterations=sum(stage.iterations for stage in stages),
         target_kl=0.02,
         max_grad_norm=0.5,
     )
     values: dict[str, Any] = dict(
         name="default",
+        env=EnvParams.train(
+            reset_on_collision=False,
+            remove_collided=True,
+            reward=RewardParams(collision_penalty=-10.0),
+        ),
         network=NetworkConfig(gru_hidden=64, actor_hidden=(128, 128), critic_hidden=(128, 128)),
         ppo=ppo,
-        stages=(
-            StageConfig(num_robots=4, iterations=40),
-            StageConfig(num_robots=10, iterations=400),
-        ),
+        stages=stages,
+        validation=ValidationConfig(every=100),
         max_minutes=60.0,
     )
     values.update(overrides)

@@ -1,8 +1,9 @@
 """Round-trip frozen config dataclasses through plain JSON-able dicts.
 
 Used to store the full configuration next to every checkpoint and exported policy, and
-to detect a checkpoint written by an incompatible configuration: unknown or missing
-fields raise :class:`~rvojax.validation.ConfigError` naming the field.
+to detect a checkpoint written by an incompatible configuration: unknown fields and
+values of the wrong type raise :class:`~rvojax.validation.ConfigError` naming the field.
+Missing fields take their defaults, so partial dicts work (``--set 'stages=[{...}]'``).
 """
 
 from __future__ import annotations
@@ -53,8 +54,21 @@ def _decode(tp: Any, value: Any, where: str) -> Any:
         args = typing.get_args(tp)
         item = args[0] if args else Any
         return tuple(_decode(item, v, f"{where}[{i}]") for i, v in enumerate(value))
-    if tp is float and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
+    # JSON scalars of the wrong type would slip past the range checks (which skip
+    # non-numbers) and fail later, far from the config; reject them here.
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if tp is bool and not isinstance(value, bool):
+        raise ConfigError(f"{where} must be true or false, got {value!r}")
+    if tp is int:
+        if number and float(value).is_integer():
+            return int(value)
+        raise ConfigError(f"{where} must be an integer, got {value!r}")
+    if tp is float:
+        if number:
+            return float(value)
+        raise ConfigError(f"{where} must be a number, got {value!r}")
+    if tp is str and not isinstance(value, str):
+        raise ConfigError(f"{where} must be a string, got {value!r}")
     return value
 
 
@@ -79,6 +93,10 @@ def replace_path(config: T, path: str, value: Any) -> T:
     names = {f.name for f in dataclasses.fields(config)}
     if head not in names:
         raise ConfigError(f"{type(config).__name__} has no field {head!r}; fields: {sorted(names)}")
+    if rest and not dataclasses.is_dataclass(getattr(config, head)):
+        raise ConfigError(
+            f"{type(config).__name__}.{head} is a value, not a config section: cannot set {path!r}"
+        )
     if rest:
         return dataclasses.replace(
             config, **{head: replace_path(getattr(config, head), rest, value)}
@@ -113,5 +131,7 @@ def _parse(tp: Any, text: str, where: str) -> Any:
         if base is str:
             return text
         return _decode(base, json.loads(text), where)
+    except ConfigError:
+        raise  # already names the field and the reason (e.g. an unknown stage field)
     except (ValueError, TypeError) as error:
         raise ConfigError(f"{where}: cannot parse {text!r} as {base}") from error

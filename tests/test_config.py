@@ -1,0 +1,184 @@
+"""Training configuration: presets match SPEC section 6 and their documented intent, stage
+scenarios and PPO overrides, and every bad value raises ConfigError naming the field."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+
+from rvojax import CircleScenario, ConfigError, EnvParams, MixtureScenario, RandomScenario
+from rvojax.config import (
+    PRESETS,
+    StageConfig,
+    TrainConfig,
+    ValidationConfig,
+    default_config,
+    paper_config,
+    preset,
+    smoke_config,
+)
+from rvojax.networks import NetworkConfig
+from rvojax.ppo import PPOConfig
+
+
+def test_presets_are_registered():
+    assert set(PRESETS) == {"default", "paper", "smoke"}
+    for name, build in PRESETS.items():
+        config = preset(name)
+        assert config == build()
+        assert config.name == name
+        hash(config)  # frozen all the way down
+
+
+def test_unknown_preset():
+    with pytest.raises(ConfigError, match=r"unknown preset 'nope'.*default.*paper.*smoke"):
+        preset("nope")
+
+
+def test_preset_overrides():
+    config = preset("smoke", seed=7, kappa=3)
+    assert (config.seed, config.kappa, config.name) == (7, 3, "smoke")
+    assert default_config(name="mine").name == "mine"
+    with pytest.raises(TypeError):
+        preset("smoke", no_such_field=1)
+
+
+def test_paper_preset_is_the_authors_setting():
+    config = paper_config()
+    assert config.network == NetworkConfig.paper()
+    assert config.ppo == PPOConfig.paper()
+    ppo = config.ppo
+    assert (ppo.gamma, ppo.gae_lambda, ppo.clip_eps) == (0.99, 0.97, 0.2)
+    assert (ppo.actor_lr, ppo.critic_lr) == (4e-6, 5e-5)
+    assert (ppo.policy_iterations, ppo.value_iterations, ppo.target_kl) == (50, 50, 0.01)
+    assert ppo.num_envs * ppo.rollout_steps == 450  # T = 450 steps per robot per epoch
+    assert [(s.num_robots, s.iterations) for s in config.stages] == [(4, 250), (10, 1500)]
+    assert not any(s.random_rotation for s in config.stages)  # starts never re-randomised
+    assert all(s.random_fraction == 0.0 for s in config.stages)  # circle only
+    assert config.env == EnvParams.train()
+    assert (config.env.max_steps, config.env.action_scale, config.kappa) == (150, 0.5, 5)
+    assert config.total_iterations == 1750
+
+
+def test_default_and_smoke_presets():
+    default = default_config()
+    assert default.ppo.update_mode == "joint" and default.ppo.normalize_advantages
+    assert default.ppo.bootstrap_truncation
+    assert default.total_iterations == sum(s.iterations for s in default.stages)
+    assert default.max_minutes is not None and default.max_minutes > 0
+    smoke = smoke_config()
+    # A seconds-long run that still walks two stages, validates and checkpoints.
+    assert len(smoke.stages) >= 2 and smoke.total_iterations <= 10
+    assert smoke.validation.every <= smoke.total_iterations
+    assert smoke.checkpoint_every <= smoke.stages[0].iterations
+    assert smoke.network.gru_hidden <= 32 and smoke.ppo.num_envs <= 8
+
+
+def test_stage_scenarios():
+    circle = StageConfig(num_robots=4, circle_radius=3.0, position_jitter=0.1).scenario()
+    assert isinstance(circle, CircleScenario)
+    assert (circle.num_robots, circle.radius, circle.position_jitter) == (4, 3.0, 0.1)
+    assert circle.random_rotation
+    random = StageConfig(num_robots=4, random_fraction=1.0, random_size=8.0).scenario()
+    assert isinstance(random, RandomScenario) and (random.num_robots, random.size) == (4, 8.0)
+    mixed = StageConfig(num_robots=4, random_fraction=0.25).scenario()
+    assert isinstance(mixed, MixtureScenario)
+    assert [type(s) for s in mixed.scenarios] == [CircleScenario, RandomScenario]
+    assert [float(w) for w in mixed.probabilities] == pytest.approx([0.75, 0.25])
+
+
+def test_stage_ppo_overrides():
+    base = PPOConfig(num_envs=16, actor_lr=1e-3, critic_lr=2e-3, encoder_lr=3e-3)
+    assert StageConfig().ppo(base) == base
+    tuned = StageConfig(num_envs=64, lr_scale=0.5).ppo(base)
+    assert tuned.num_envs == 64
+    assert (tuned.actor_lr, tuned.critic_lr, tuned.encoder_lr) == (5e-4, 1e-3, 1.5e-3)
+    assert (
+        dataclasses.replace(tuned, num_envs=16, actor_lr=1e-3, critic_lr=2e-3, encoder_lr=3e-3)
+        == base
+    )
+
+
+def test_total_iterations():
+    config = TrainConfig(stages=(StageConfig(2, 3), StageConfig(3, 0), StageConfig(4, 5)))
+    assert config.total_iterations == 8
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "pattern"),
+    [
+        (dict(num_robots=0), "num_robots"),
+        (dict(num_robots=2.5), "num_robots"),
+        (dict(num_robots=300), "num_robots"),
+        (dict(iterations=-1), "iterations"),
+        (dict(iterations=1.5), "iterations"),
+        (dict(random_fraction=1.5), "random_fraction"),
+        (dict(random_fraction=-0.1), "random_fraction"),
+        (dict(num_envs=0), "num_envs"),
+        (dict(lr_scale=0.0), "lr_scale"),
+        (dict(lr_scale=math.inf), "lr_scale"),
+        (dict(circle_radius=0.0), "radius"),
+        (dict(circle_radius=math.nan), "radius"),
+        (dict(position_jitter=-0.1), "position_jitter"),
+        (dict(num_robots=40, circle_radius=1.0), "overlap"),
+        (dict(min_robots=0), "min_robots"),
+        (dict(num_robots=4, min_robots=5), "min_robots"),
+        (dict(random_fraction=0.5, random_size=-1.0), "size"),
+    ],
+)
+def test_stage_config_validation(kwargs, pattern):
+    with pytest.raises(ConfigError, match=pattern):
+        StageConfig(**kwargs)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "pattern"),
+    [
+        (dict(every=-1), "every"),
+        (dict(episodes=0), "episodes"),
+        (dict(episodes=2.5), "episodes"),
+        (dict(scenario="corridor"), "scenario"),
+        (dict(robots=()), "robots"),
+        (dict(robots=(0,)), "robots"),
+        (dict(robots=(10, -2)), "robots"),
+        (dict(robots=(2.5,)), "robots"),
+        (dict(robots=("ten",)), "robots"),
+        (dict(seed=-1), "seed"),
+        (dict(seed=0.5), "seed"),
+    ],
+)
+def test_validation_config_validation(kwargs, pattern):
+    with pytest.raises(ConfigError, match=pattern):
+        ValidationConfig(**kwargs)
+
+
+def test_validation_config_normalises_robots():
+    assert ValidationConfig(robots=[6, 10]).robots == (6, 10)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "pattern"),
+    [
+        (dict(stages=()), "stages"),
+        (dict(kappa=0), "kappa"),
+        (dict(kappa=65), "kappa"),
+        (dict(kappa=2.5), "kappa"),
+        (dict(checkpoint_every=0), "checkpoint_every"),
+        (dict(max_minutes=0.0), "max_minutes"),
+        (dict(max_minutes=-5.0), "max_minutes"),
+        (dict(max_minutes=math.inf), "max_minutes"),
+        (dict(seed=-1), "seed"),
+        (dict(seed=1.5), "seed"),
+        (dict(seed=2**32), "seed"),
+    ],
+)
+def test_train_config_validation(kwargs, pattern):
+    with pytest.raises(ConfigError, match=pattern):
+        TrainConfig(**kwargs)
+
+
+def test_train_config_accepts_lists_of_stages():
+    config = TrainConfig(stages=[StageConfig(2, 1)], max_minutes=None)
+    assert config.stages == (StageConfig(2, 1),) and config.max_minutes is None

@@ -1,0 +1,388 @@
+"""The training driver and CLI end to end on the smoke preset: run directory contents,
+bit-exact resume (stopped mid-stage and at a stage boundary), refusals with exit code 2,
+divergence with exit code 3 keeping the last good files, --help and --print-config."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import io
+import json
+import runpy
+import shutil
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.experimental.compilation_cache import compilation_cache
+
+import rvojax.train as train_module
+from rvojax.checkpoint import load_policy, read_checkpoint_record, read_policy
+from rvojax.config import TrainConfig, smoke_config
+from rvojax.serialization import from_dict
+from rvojax.train import TrainingDiverged, build_parser, main, train
+
+SMOKE = ["--preset", "smoke", "--no-progress"]
+ROOT = Path(__file__).resolve().parent.parent
+# Everything in an iteration record that does not depend on the wall clock.
+TIMING = {"wall_s", "robot_steps_per_s"}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _compilation_cache(tmp_path_factory):
+    """Every run of this module compiles the same few programs: a persistent XLA cache
+    compiles them once. The previous settings are restored afterwards."""
+    names = (
+        "jax_compilation_cache_dir",
+        "jax_persistent_cache_min_compile_time_secs",
+        "jax_persistent_cache_min_entry_size_bytes",
+    )
+    old = {name: getattr(jax.config, name) for name in names}
+    jax.config.update(names[0], str(tmp_path_factory.getbasetemp() / "xla-cache"))
+    jax.config.update(names[1], 0.0)
+    jax.config.update(names[2], -1)
+    compilation_cache.reset_cache()
+    yield
+    for name, value in old.items():
+        jax.config.update(name, value)
+    compilation_cache.reset_cache()
+
+
+def run_main(argv):
+    """``main(argv)`` with stdout and stderr captured: ``(code, out, err)``."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main([str(a) for a in argv])
+    return code, out.getvalue(), err.getvalue()
+
+
+def read_metrics(run):
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    records = [json.loads(line) for line in lines]
+    assert all(isinstance(r, dict) for r in records)
+    iterations = [r for r in records if "validation" not in r]
+    validations = [r for r in records if "validation" in r]
+    return iterations, validations
+
+
+def final_params(run, which="final"):
+    return read_policy(run / which)[0]
+
+
+def assert_same_params(a, b):
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    for x, y in zip(la, lb, strict=True):
+        assert np.asarray(x).tobytes() == np.asarray(y).tobytes()
+
+
+def assert_same_history(run, reference):
+    """The same iteration records (timings aside) and validation results."""
+    got, got_val = read_metrics(run)
+    want, want_val = read_metrics(reference)
+    strip = lambda rs: [{k: v for k, v in r.items() if k not in TIMING} for r in rs]
+    assert strip(got) == strip(want)
+    strip_val = lambda rs: [{k: v for k, v in r.items() if k != "wall_s"} for r in rs]
+    assert strip_val(got_val) == strip_val(want_val)
+
+
+def snapshot(directory):
+    """``{relative path: sha256}`` of every file below ``directory``."""
+    return {
+        str(p.relative_to(directory)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(directory.rglob("*"))
+        if p.is_file()
+    }
+
+
+# ------------------------------------------------------------------ runs
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    return tmp_path_factory.mktemp("runs")
+
+
+@pytest.fixture(scope="module")
+def reference(runs):
+    """One uninterrupted smoke run through the CLI."""
+    run = runs / "reference"
+    code, out, err = run_main([*SMOKE, "--out", run])
+    return run, code, out, err
+
+
+@pytest.fixture(scope="module")
+def stopped_at_boundary(runs):
+    """The smoke run stopped by ``train(max_iterations=2)``, exactly where stage 1 ends;
+    with a pristine copy for the divergence test."""
+    run = runs / "boundary"
+    messages = []
+    result = train(smoke_config(), run, progress=False, max_iterations=2, log=messages.append)
+    copy = runs / "boundary-copy"
+    shutil.copytree(run, copy)
+    return run, copy, result, messages
+
+
+def test_smoke_end_to_end(reference):
+    run, code, out, err = reference
+    assert code == 0, err
+    assert "finished after 4 iterations" in out and str(run / "best" / "policy.npz") in out
+    assert "Traceback" not in err
+    stored = json.loads((run / "config.json").read_text())
+    assert from_dict(TrainConfig, stored) == smoke_config()
+    iterations, validations = read_metrics(run)
+    assert [r["iteration"] for r in iterations] == [1, 2, 3, 4]
+    assert [(r["stage"], r["robots"]) for r in iterations] == [(0, 2), (0, 2), (1, 3), (1, 3)]
+    for r in iterations:
+        for key in ("policy_loss", "value_loss", "entropy", "approx_kl", "mean_reward"):
+            assert np.isfinite(r[key]), key
+        assert r["update_epochs"] >= 1 and r["samples"] > 0
+        assert r["env_steps"] == r["iteration"] * 4 * 16  # num_envs x rollout_steps
+    # Validation every 2 iterations (and at each stage end), on 3 robots.
+    assert [v["iteration"] for v in validations] == [2, 4]
+    for v in validations:
+        result = v["validation"]["3"]
+        assert 0.0 <= result["success_rate"] <= 1.0 and 0.0 <= result["collision_rate"] <= 1.0
+        assert v["score"] == result["success_rate"] and isinstance(v["best"], bool)
+    assert validations[0]["best"]  # the first validation is always the best so far
+    # Checkpoints (the last two) and both policies.
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["3", "4"]
+    step, record = read_checkpoint_record(run / "checkpoints")
+    assert step == 4 and record["iteration"] == 4 and record["stage"] == 2
+    best, final = load_policy(run), load_policy(run / "final")
+    assert best.config == final.config == smoke_config()
+    assert best.extra["iteration"] in (2, 4) and "validation" in best.extra
+    assert final.extra == {"iteration": 4}
+
+
+def test_resume_mid_stage_is_bit_exact(reference, runs):
+    """Stop after iteration 1 (inside stage 1) with --max-iterations, resume, and end
+    exactly where the uninterrupted run ended."""
+    run = runs / "mid"
+    code, out, err = run_main([*SMOKE, "--out", run, "--max-iterations", 1])
+    assert code == 0, err
+    assert "stopped after 1 iterations" in out
+    step, record = read_checkpoint_record(run / "checkpoints")
+    assert (step, record["stage"], record["stage_iteration"]) == (1, 0, 1)
+    assert read_policy(run / "final")[2] == {"iteration": 1, "stopped_early": True}
+    code, out, err = run_main(["--resume", run, "--no-progress"])
+    assert code == 0, err
+    assert "finished after 4 iterations" in out
+    assert_same_params(final_params(run), final_params(reference[0]))
+    assert_same_params(final_params(run, "best"), final_params(reference[0], "best"))
+    assert_same_history(run, reference[0])
+
+
+def test_resume_at_stage_boundary_is_bit_exact(reference, stopped_at_boundary):
+    run, _, result, messages = stopped_at_boundary
+    assert not result.completed and result.iterations == 2 and result.run_dir == run
+    assert 0.0 <= result.best_score <= 1.0
+    assert any("stage 1/2" in m for m in messages)
+    step, record = read_checkpoint_record(run / "checkpoints")
+    assert (step, record["stage"], record["stage_iteration"]) == (2, 1, 0)
+    code, out, err = run_main(["--resume", run, "--no-progress"])
+    assert code == 0, err
+    assert "stage 2/2" in out and "stage 1/2" not in out  # stage 1 is not rerun
+    assert_same_params(final_params(run), final_params(reference[0]))
+    assert_same_history(run, reference[0])
+
+
+def test_time_limit_stops_with_a_checkpoint(runs):
+    run = runs / "timed"
+    code, out, err = run_main([*SMOKE, "--out", run, "--max-minutes", "1e-6"])
+    assert code == 0, err
+    assert "time limit" in out and "stopped after 1 iterations" in out
+    assert read_checkpoint_record(run / "checkpoints")[0] == 1
+    assert read_policy(run / "final")[2]["stopped_early"]
+
+
+# ------------------------------------------------------------------ refusals
+
+
+def test_refuses_a_directory_holding_a_run(reference, tmp_path):
+    run = reference[0]
+    before = snapshot(run)
+    code, _, err = run_main([*SMOKE, "--out", run])
+    assert code == 2
+    assert err.startswith("error: ") and "already holds a run" in err and "--resume" in err
+    assert snapshot(run) == before
+    # Checkpoints alone (no config.json) also mark a run.
+    partial = tmp_path / "partial"
+    shutil.copytree(run / "checkpoints", partial / "checkpoints")
+    code, _, err = run_main([*SMOKE, "--out", partial])
+    assert code == 2 and "already holds a run" in err
+    assert not (partial / "config.json").exists()
+
+
+def _single_error_line(err):
+    lines = [line for line in err.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def test_resume_missing_run(tmp_path):
+    missing = tmp_path / "nowhere"
+    code, _, err = run_main(["--resume", missing, "--no-progress"])
+    assert code == 2
+    line = _single_error_line(err)
+    assert str(missing) in line and "no training checkpoint" in line
+    assert not missing.exists()
+
+
+@pytest.mark.parametrize("part", ["record", "state"])
+def test_resume_corrupt_checkpoint(reference, tmp_path, part):
+    run = tmp_path / "run"
+    shutil.copytree(reference[0], run)
+    damaged = 0
+    for step in ("3", "4"):
+        for path in (run / "checkpoints" / step / part).rglob("*"):
+            if path.is_file() and path.stat().st_size > 0:
+                path.write_bytes(b"\x00garbage" * 8)
+                damaged += 1
+    assert damaged
+    code, _, err = run_main(["--resume", run, "--no-progress"])
+    assert code == 2
+    assert str(run) in _single_error_line(err)
+
+
+@pytest.mark.parametrize(
+    "flags",
+    [
+        ["--seed", "3"],
+        ["--set", "ppo.actor_lr=1e-4"],
+        ["--out", "elsewhere"],
+        ["--num-envs", "8"],
+        ["--rollout-steps", "8"],
+        ["--max-minutes", "5"],
+    ],
+)
+def test_resume_refuses_config_flags(reference, flags):
+    run = reference[0]
+    before = snapshot(run)
+    code, _, err = run_main(["--resume", run, *flags])
+    assert code == 2
+    line = _single_error_line(err)
+    assert "--resume uses the stored config" in line and flags[0] in line
+    assert snapshot(run) == before
+
+
+@pytest.mark.parametrize(
+    ("flags", "pattern"),
+    [
+        (["--set", "ppo.bogus=1"], "PPOConfig has no field 'bogus'"),
+        (["--set", "seed"], "FIELD=VALUE"),
+        (["--set", "ppo.num_envs=0"], "PPOConfig.num_envs"),
+        (["--set", 'stages=[{"num_robots": 2, "bogus": 1}]'], "bogus"),
+        (["--set", 'stages=[{"num_robots": "two"}]'], "num_robots"),
+        (["--seed", "-1"], "TrainConfig.seed"),
+        (["--num-envs", "0"], "PPOConfig.num_envs"),
+    ],
+)
+def test_bad_config_flags(tmp_path, flags, pattern):
+    code, _, err = run_main([*SMOKE, "--out", tmp_path / "run", *flags])
+    assert code == 2
+    assert pattern in _single_error_line(err)
+    assert not (tmp_path / "run").exists()
+
+
+# ------------------------------------------------------------------ divergence
+
+
+def test_divergence_keeps_the_last_good_state(stopped_at_boundary, monkeypatch):
+    """NaN observations from the start of stage 2 (a simulator gone wrong): exit code 3,
+    and the checkpoint, best policy and metrics of iteration 2 stay as they were."""
+    _, run, _, _ = stopped_at_boundary
+    real_init_runner = train_module.init_runner
+
+    def poisoned(*args, **kwargs):
+        runner = real_init_runner(*args, **kwargs)
+        return runner.replace(obs=runner.obs.replace(proprio=runner.obs.proprio * jnp.nan))
+
+    monkeypatch.setattr(train_module, "init_runner", poisoned)
+    kept = {name: snapshot(run / name) for name in ("checkpoints", "best", "final")}
+    metrics_before = (run / "metrics.jsonl").read_text()
+    code, _, err = run_main(["--resume", run, "--no-progress"])
+    assert code == 3
+    line = _single_error_line(err)
+    assert "NaN/Inf at iteration 3" in line and "is kept" in line
+    for name, files in kept.items():
+        assert snapshot(run / name) == files, name
+    assert read_checkpoint_record(run / "checkpoints")[0] == 2
+    assert (run / "metrics.jsonl").read_text() == metrics_before
+    # The Python API raises the exception itself.
+    with pytest.raises(TrainingDiverged, match="NaN/Inf"):
+        train(smoke_config(), run, resume=True, progress=False, log=lambda _: None)
+    assert read_checkpoint_record(run / "checkpoints")[0] == 2
+
+
+# ------------------------------------------------------------------ CLI surface
+
+
+EXPECTED_FLAGS = {
+    "--preset",
+    "--out",
+    "--resume",
+    "--seed",
+    "--max-minutes",
+    "--num-envs",
+    "--rollout-steps",
+    "--set",
+    "--max-iterations",
+    "--print-config",
+    "--no-progress",
+    "--tensorboard",
+}
+
+
+def test_help_documents_every_flag(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["--help"])
+    assert info.value.code == 0
+    text = capsys.readouterr().out
+    parser_flags = {
+        option
+        for action in build_parser()._actions
+        for option in action.option_strings
+        if option.startswith("--") and option != "--help"
+    }
+    assert parser_flags == EXPECTED_FLAGS
+    for action in build_parser()._actions:
+        assert action.help and len(action.help) > 10, action.option_strings
+    for flag in EXPECTED_FLAGS:
+        assert flag in text, flag
+    for word in ("default", "paper", "smoke", "FIELD=VALUE", "ppo.actor_lr", "--resume"):
+        assert word in text
+
+
+def test_train_py_front(capsys, monkeypatch):
+    """``python train.py`` runs rvojax.train.main."""
+    monkeypatch.setattr(sys, "argv", ["train.py", "--preset", "smoke", "--print-config"])
+    with pytest.raises(SystemExit) as info:
+        runpy.run_path(str(ROOT / "train.py"), run_name="__main__")
+    assert info.value.code == 0
+    assert from_dict(TrainConfig, json.loads(capsys.readouterr().out)) == smoke_config()
+
+
+def test_print_config(reference):
+    code, out, _ = run_main(
+        ["--preset", "smoke", "--print-config", "--seed", 5, "--num-envs", 3,
+         "--set", "network.actor_hidden=[8, 8]", "--set", "max_minutes=2"]
+    )  # fmt: skip
+    assert code == 0
+    base = smoke_config(seed=5, max_minutes=2.0)
+    expected = dataclasses.replace(
+        base,
+        ppo=dataclasses.replace(base.ppo, num_envs=3),
+        network=dataclasses.replace(base.network, actor_hidden=(8, 8)),
+    )
+    assert from_dict(TrainConfig, json.loads(out)) == expected
+    # With --resume, the stored config of that run.
+    code, out, _ = run_main(["--resume", reference[0], "--print-config"])
+    assert code == 0 and from_dict(TrainConfig, json.loads(out)) == smoke_config()
+    code, out, _ = run_main(["--preset", "paper", "--print-config"])
+    assert code == 0 and json.loads(out)["name"] == "paper"
