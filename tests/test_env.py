@@ -548,7 +548,7 @@ def test_remove_collided_takes_wrecks_out_of_the_world(scene):
     state = scene([[0.0, 0.0], [0.45, 0.0], [0.2, 1.0]], goal=[[0, -5], [0, -5], [5, 5]])
     keep = EnvParams.train(reset_on_collision=False)
     remove = EnvParams.train(reset_on_collision=False, remove_collided=True)
-    obs_keep, new_keep, *_ = step_env(state, params=keep)
+    obs_keep, *_ = step_env(state, params=keep)
     obs_rm, new_rm, *_, info = step_env(state, params=remove)
     assert new_rm.collided[:2].all() and info["collided_now"][:2].all()
     # Kept as static obstacles: robot 2 sees both wrecks; removed: it sees nobody.
@@ -559,7 +559,7 @@ def test_remove_collided_takes_wrecks_out_of_the_world(scene):
     position = np.array(new_rm.position)
     position[2] = [0.0, 0.3]  # overlapping wreck 0
     wreck = jax.tree.map(jnp.asarray, new_rm).replace(position=jnp.asarray(position))
-    *_, terminated, _, info = step_env(wreck, params=remove)
+    *_, info = step_env(wreck, params=remove)
     assert not info["collided_now"][2]
     *_, info = step_env(wreck, params=keep)
     assert info["collided_now"][2]
