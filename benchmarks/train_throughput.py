@@ -10,7 +10,7 @@ For each network (the paper's size and rvojax's default) it measures, after comp
 - ``matmul_gflops``: this machine's float32 matmul rate (2048^3, median), measured in the
   same run, and the rollout's fraction of it.
 
-    python benchmarks/train_throughput.py [--quick]
+    python benchmarks/train_throughput.py [--quick] [--paper-ppo]
 
 Prints one JSON object per line.
 """
@@ -119,6 +119,11 @@ def main() -> None:
     parser.add_argument(
         "--rollout-envs", type=int, default=256, help="environments in the rollout-only measurement"
     )
+    parser.add_argument(
+        "--paper-ppo",
+        action="store_true",
+        help="also time the paper-sized network under the authors' full-batch PPO (minutes)",
+    )
     args = parser.parse_args()
     repeats = 2 if args.quick else 5
     print(
@@ -131,11 +136,10 @@ def main() -> None:
     # The paper-sized network under rvojax's default PPO settings (so both rows share
     # batch shapes), and under the authors' own full-batch settings.
     paper_net = dataclasses.replace(default, network=NetworkConfig.paper())
-    for name, config in (
-        ("default", default),
-        ("paper-size", paper_net),
-        ("paper-size, paper PPO", paper_config()),
-    ):
+    runs = [("default", default), ("paper-size", paper_net)]
+    if args.paper_ppo:
+        runs.append(("paper-size, paper PPO", paper_config()))
+    for name, config in runs:
         row = measure(name, config, args.robots, repeats, matmul, args.rollout_envs)
         print(json.dumps(row), flush=True)
     print(json.dumps({"matmul_gflops_end": round(matmul_gflops(), 1)}))

@@ -129,3 +129,28 @@ def make_state():
     """The :func:`build_state` helper (test modules cannot import each other under
     ``--import-mode=importlib``)."""
     return build_state
+
+
+@pytest.fixture(scope="module")
+def persistent_compilation_cache(tmp_path_factory):
+    """A persistent XLA cache for one test module (opt in with
+    ``pytestmark = pytest.mark.usefixtures("persistent_compilation_cache")``): programs
+    rebuilt from scratch (determinism and resume checks) compile once. The previous
+    settings are restored afterwards."""
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache
+
+    names = (
+        "jax_compilation_cache_dir",
+        "jax_persistent_cache_min_compile_time_secs",
+        "jax_persistent_cache_min_entry_size_bytes",
+    )
+    old = {name: getattr(jax.config, name) for name in names}
+    jax.config.update(names[0], str(tmp_path_factory.getbasetemp() / "xla-cache"))
+    jax.config.update(names[1], 0.0)
+    jax.config.update(names[2], -1)
+    compilation_cache.reset_cache()
+    yield
+    for name, value in old.items():
+        jax.config.update(name, value)
+    compilation_cache.reset_cache()

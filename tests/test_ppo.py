@@ -11,7 +11,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.experimental.compilation_cache import compilation_cache
 
 from rvojax import CircleScenario, ConfigError, EnvParams, NavigationEnv, Observation
 from rvojax.networks import ActorCritic, NetworkConfig, init_params, param_labels
@@ -33,24 +32,8 @@ TINY = NetworkConfig(gru_hidden=8, actor_hidden=(16,), critic_hidden=(16,))
 NETWORK = ActorCritic(TINY)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _compilation_cache(tmp_path_factory):
-    """A persistent XLA cache for this module, so a program rebuilt from scratch (the
-    determinism check) is not compiled twice; the previous settings are restored."""
-    names = (
-        "jax_compilation_cache_dir",
-        "jax_persistent_cache_min_compile_time_secs",
-        "jax_persistent_cache_min_entry_size_bytes",
-    )
-    old = {name: getattr(jax.config, name) for name in names}
-    jax.config.update(names[0], str(tmp_path_factory.getbasetemp() / "xla-cache"))
-    jax.config.update(names[1], 0.0)
-    jax.config.update(names[2], -1)
-    compilation_cache.reset_cache()
-    yield
-    for name, value in old.items():
-        jax.config.update(name, value)
-    compilation_cache.reset_cache()
+# Programs rebuilt from scratch (determinism, resume) are compiled once per module.
+pytestmark = pytest.mark.usefixtures("persistent_compilation_cache")
 
 
 # ------------------------------------------------------------------ GAE

@@ -18,7 +18,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.experimental.compilation_cache import compilation_cache
 
 import rvojax.train as train_module
 from rvojax.checkpoint import load_policy, read_checkpoint_record, read_policy
@@ -32,24 +31,8 @@ ROOT = Path(__file__).resolve().parent.parent
 TIMING = {"wall_s", "robot_steps_per_s"}
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _compilation_cache(tmp_path_factory):
-    """Every run of this module compiles the same few programs: a persistent XLA cache
-    compiles them once. The previous settings are restored afterwards."""
-    names = (
-        "jax_compilation_cache_dir",
-        "jax_persistent_cache_min_compile_time_secs",
-        "jax_persistent_cache_min_entry_size_bytes",
-    )
-    old = {name: getattr(jax.config, name) for name in names}
-    jax.config.update(names[0], str(tmp_path_factory.getbasetemp() / "xla-cache"))
-    jax.config.update(names[1], 0.0)
-    jax.config.update(names[2], -1)
-    compilation_cache.reset_cache()
-    yield
-    for name, value in old.items():
-        jax.config.update(name, value)
-    compilation_cache.reset_cache()
+# Programs rebuilt from scratch (determinism, resume) are compiled once per module.
+pytestmark = pytest.mark.usefixtures("persistent_compilation_cache")
 
 
 def run_main(argv):
