@@ -94,6 +94,11 @@ def save_policy(
     return directory / POLICY_FILE
 
 
+def shipped_policies() -> list[str]:
+    """Names of the policies shipped in ``rvojax/policies/``."""
+    return sorted(d.name for d in PACKAGE_POLICIES.glob("*") if (d / POLICY_FILE).is_file())
+
+
 def resolve_policy_path(path_or_name: str | os.PathLike) -> Path:
     """A policy file from a name shipped in the package, a policy directory, a
     ``policy.npz`` file, or a training run directory (its ``best/`` policy)."""
@@ -106,9 +111,9 @@ def resolve_policy_path(path_or_name: str | os.PathLike) -> Path:
     for candidate in candidates:
         if candidate.is_file():
             return candidate
-    shipped = sorted(d.name for d in PACKAGE_POLICIES.glob("*") if (d / POLICY_FILE).is_file())
     raise CheckpointError(
-        f"no policy found at {text!r}: expected a shipped policy name {shipped}, a directory "
+        f"no policy found at {text!r}: expected a shipped policy name {shipped_policies()}, a "
+        "directory "
         f"with {POLICY_FILE}, a {POLICY_FILE} file, or a training run directory with best/"
     )
 

@@ -52,10 +52,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from rvojax.baselines import DesiredVelocityController, NHOrcaController, OrcaController
-from rvojax.checkpoint import PACKAGE_POLICIES, POLICY_FILE, CheckpointError, load_policy
+from rvojax.checkpoint import CheckpointError, load_policy, shipped_policies
 from rvojax.controller import Controller
 from rvojax.env import EnvParams, EnvState, NavigationEnv
-from rvojax.networks import ActorCritic, NetworkConfig
+from rvojax.networks import ActorCritic
 from rvojax.observation import Observation
 from rvojax.rollout import EpisodeStats, reset_episodes, run_from_states
 from rvojax.scenarios import Layout, Scenario, make_scenario, scenario_names
@@ -256,7 +256,7 @@ def resolve_policy(name: str) -> EvalPolicy:
         kappa=config.kappa,
         params=policy.params,
         make_controller=lambda p: NetworkController(network, p, name),
-        program_key=("network", _network_key(config.network)),
+        program_key=("network", _config_key(config.network)),
         description=f"RL-RVO policy {name} (trained config {config.name!r}, "
         f"mu = {config.env.action_scale})",
         chunk_size=NETWORK_CHUNK,
@@ -267,12 +267,8 @@ def _looks_like_path(name: str) -> bool:
     return os.sep in name or name.endswith(".npz") or os.path.exists(name)
 
 
-def shipped_policies() -> list[str]:
-    """Names of the policies shipped in ``rvojax/policies/``."""
-    return sorted(d.name for d in PACKAGE_POLICIES.glob("*") if (d / POLICY_FILE).is_file())
-
-
-def _network_key(config: NetworkConfig) -> str:
+def _config_key(config: Any) -> str:
+    """A hashable identity of a config dataclass (a network or environment config)."""
     return json.dumps(to_dict(config), sort_keys=True)
 
 
@@ -459,10 +455,6 @@ def summarize(stats: EpisodeStats, team: np.ndarray | None = None) -> dict[str, 
 # ------------------------------------------------------------------------ running
 
 
-def _first(tree: Any) -> Any:
-    return jax.tree.map(lambda x: x[0], tree)
-
-
 def _zero_obs(env: NavigationEnv, state: EnvState) -> Observation:
     """An all-zero observation batch shaped like ``env.observe`` of ``state (E, ...)``."""
     e = state.active.shape[0]
@@ -511,10 +503,6 @@ def _compiled(key: tuple, build: Callable[[], Any]) -> tuple[Any, float]:
     executable = build()
     _COMPILED[key] = executable
     return executable, time.perf_counter() - t0
-
-
-def _params_key(params: EnvParams) -> str:
-    return json.dumps(to_dict(params), sort_keys=True)
 
 
 def draw_episodes(
@@ -577,15 +565,19 @@ class Evaluator:
         shape = (scenario.num_slots, scenario.num_segments, scenario.num_discs)
 
         record = self.record_positions
-        base_key = (policy.program_key, _params_key(env_params), policy.kappa, shape)
+        base_key = (policy.program_key, _config_key(env_params), policy.kappa, shape)
 
         # step_env does not depend on the scenario generator, so this program serves
         # every scenario of this shape.
-        def program(params, state, act_keys):
-            observe = jax.vmap(env.observe, in_axes=(0, None))
+        def observe(states: EnvState) -> Observation:
             # Baselines read the true state only: a zero observation leaves the
             # simulator's observation unused, so XLA drops its computation.
-            obs = observe(state, env_params) if policy.uses_observation else _zero_obs(env, state)
+            if not policy.uses_observation:
+                return _zero_obs(env, states)
+            return jax.vmap(env.observe, in_axes=(0, None))(states, env_params)
+
+        def program(params, state, act_keys):
+            obs = observe(state)
             controller = policy.make_controller(params)
             stats, positions, snaps = run_from_states(
                 env,
@@ -598,11 +590,7 @@ class Evaluator:
                 chunk_size=policy.chunk_size,
                 snapshot_every=SNAPSHOT_EVERY,
             )
-            snap_obs = (
-                observe(snaps.state, env_params)
-                if policy.uses_observation
-                else _zero_obs(env, snaps.state)
-            )
+            snap_obs = observe(snaps.state)
             team = team_speed(positions, state.active, stats.length, env_params.dt)
             return stats, positions[0] if record else None, snaps, snap_obs, team
 
@@ -638,7 +626,7 @@ class Evaluator:
 
         trajectory = None
         if positions is not None:
-            first = _first(state)
+            first = _index(state, 0)
             length = int(stats.length[0])
             trajectory = dict(
                 positions=np.asarray(positions[: length + 1]),
@@ -1194,6 +1182,8 @@ def main(argv: list[str] | None = None) -> int:
                 ) from None
         if args.seed < 0 or args.seed >= 2**31:
             raise EvaluationError(f"--seed must be in [0, 2**31), got {args.seed}")
+        # Checked here too (evaluate() checks them for library callers), so that every
+        # bad argument is rejected before any policy is loaded or anything printed.
         if args.episodes < 1:
             raise EvaluationError(f"--episodes must be >= 1, got {args.episodes}")
         if args.max_steps is not None and args.max_steps < 1:

@@ -130,14 +130,13 @@ def plot_metrics(
                 xs_all |= set(table.get(scenario, {}))
             ax.set_xticks(sorted(xs_all))
             ax.grid(True, alpha=0.3)
-    handles, labels = {}, {}
+    handles: dict[str, Any] = {}  # one entry per label across all panels
     for ax in axes.flat:
         for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
             handles.setdefault(lab, h)
-            labels.setdefault(lab, lab)
     fig.legend(
         list(handles.values()),
-        list(labels.values()),
+        list(handles),
         loc="lower center",
         ncol=min(len(handles), 6),
         frameon=False,
@@ -371,55 +370,16 @@ def plot_trajectory_panels(
 def marker_legend(marker_every: int = 10, dt: float = 0.1) -> list[Line2D]:
     """Legend entries explaining the trajectory markers (in neutral grey)."""
     grey = "0.35"
+
+    def entry(label: str, **style: Any) -> Line2D:
+        return Line2D([], [], **{"linestyle": "", "color": grey, **style}, label=label)
+
     return [
-        Line2D(
-            [],
-            [],
-            marker="o",
-            linestyle="",
-            markerfacecolor="none",
-            markeredgecolor=grey,
-            markersize=9,
-            label="start",
-        ),
-        Line2D(
-            [],
-            [],
-            marker="*",
-            linestyle="",
-            color=grey,
-            markeredgecolor="k",
-            markersize=11,
-            label="goal",
-        ),
-        Line2D(
-            [],
-            [],
-            marker="o",
-            linestyle="",
-            color=grey,
-            markeredgecolor="k",
-            markersize=9,
-            label="final position",
-        ),
-        Line2D(
-            [],
-            [],
-            marker=".",
-            linestyle="-",
-            color=grey,
-            label=f"path, dot every {marker_every * dt:g} s",
-        ),
-        Line2D(
-            [],
-            [],
-            marker="x",
-            linestyle="",
-            color="red",
-            markeredgewidth=2.5,
-            markersize=9,
-            label="collision",
-        ),
+        entry("start", marker="o", markerfacecolor="none", markeredgecolor=grey, markersize=9),
+        entry("goal", marker="*", markeredgecolor="k", markersize=11),
+        entry("final position", marker="o", markeredgecolor="k", markersize=9),
+        entry(f"path, dot every {marker_every * dt:g} s", marker=".", linestyle="-"),
+        entry("collision", marker="x", color="red", markeredgewidth=2.5, markersize=9),
     ]
 
 

@@ -147,7 +147,7 @@ def run_from_states(
         env, params, controller, *batch, record_positions, snapshot_every
     )
     if chunk_size is None or chunk_size >= e:
-        out = run((obs, state, act_keys))
+        stats, positions, snaps = run((obs, state, act_keys))
     else:
         groups = -(-e // chunk_size)
         pad = groups * chunk_size - e
@@ -157,14 +157,11 @@ def run_from_states(
             x = jnp.concatenate([x, jnp.repeat(x[:1], pad, axis=0)]) if pad else x
             return x.reshape(groups, chunk_size, *x.shape[1:])
 
-        out = jax.lax.map(run, jax.tree.map(split, (obs, state, act_keys)))
-        stats, positions, snaps = out
+        stats, positions, snaps = jax.lax.map(run, jax.tree.map(split, (obs, state, act_keys)))
         merge = lambda x: x.reshape(groups * chunk_size, *x.shape[2:])[:e]
         stats = jax.tree.map(merge, stats)
         positions = None if positions is None else merge(positions)
         snaps = None if snaps is None else jax.tree.map(lambda x: x[0], snaps)
-        out = (stats, positions, snaps)
-    stats, positions, snaps = out
     return (stats, positions, snaps) if snapshot_every > 0 else (stats, positions)
 
 

@@ -154,3 +154,22 @@ def persistent_compilation_cache(tmp_path_factory):
     for name, value in old.items():
         jax.config.update(name, value)
     compilation_cache.reset_cache()
+
+
+def _ramp_speeds(distance, tolerance, mu=0.5, speed=1.5, dt=0.1) -> list[float]:
+    """Forward speeds (m/s), one per step, of a lone robot aimed at its goal that
+    accelerates by ``mu`` per step (increment clipped to 1) up to ``speed`` until within
+    ``tolerance`` of a goal ``distance`` away: a plain 1-d count, independent of the
+    simulator. Its length is the arrival step."""
+    travelled, velocity, speeds = 0.0, 0.0, []
+    while distance - travelled > tolerance:
+        velocity = min(speed, velocity + mu)
+        travelled += velocity * dt
+        speeds.append(velocity)
+    return speeds
+
+
+@pytest.fixture(scope="session")
+def ramp_speeds():
+    """:func:`_ramp_speeds`, the hand count shared by the rollout and evaluation tests."""
+    return _ramp_speeds

@@ -151,6 +151,7 @@ def test_shipped_policies(tmp_path, params, monkeypatch):
     save_policy(shipped / "demo", params, CONFIG, extra={"shipped": True})
     monkeypatch.setattr(ckpt, "PACKAGE_POLICIES", shipped)
     assert load_policy("demo").extra == {"shipped": True}
+    assert ckpt.shipped_policies() == ["demo"]
     with pytest.raises(CheckpointError, match=r"no policy found at 'nope'.*\['demo'\]"):
         load_policy("nope")
 

@@ -46,18 +46,6 @@ TIMING_KEYS = {
 }
 
 
-def ramp(distance: float, tolerance: float, mu: float = 0.5, speed: float = 1.5, dt=0.1):
-    """Forward speeds (m/s), one per step, of a robot aimed at its goal that accelerates
-    by ``mu`` per step (increment clipped to 1) up to ``speed`` until within
-    ``tolerance``: a plain 1-d count, independent of the simulator."""
-    travelled, velocity, speeds = 0.0, 0.0, []
-    while distance - travelled > tolerance:
-        velocity = min(speed, velocity + mu)
-        travelled += velocity * dt
-        speeds.append(velocity)
-    return speeds
-
-
 def straight_pair(distances=(6.0, 3.0)) -> LayoutScenario:
     """Robots 10 m apart (beyond sensing range), each facing its goal."""
     start = [[0.0, 10.0 * i] for i in range(len(distances))]
@@ -73,10 +61,10 @@ def run_setting(policy: str, scenario, robots: int, episodes: int = 3, max_steps
 # ------------------------------------------------------------------------- metrics
 
 
-def test_metrics_of_straight_runs_match_a_hand_count():
+def test_metrics_of_straight_runs_match_a_hand_count(ramp_speeds):
     result = run_setting("desired", straight_pair(), robots=2)
     tol = EnvParams.evaluation().goal_tolerance
-    a, b = ramp(6.0, tol), ramp(3.0, tol)
+    a, b = ramp_speeds(6.0, tol), ramp_speeds(3.0, tol)
     assert (len(a), len(b)) == (40, 20)  # 0.05 + 0.1 + 0.15 m, then 0.15 m per step
     assert result.success_rate == 1.0
     assert result.collisions == 0 and result.timeouts == 0

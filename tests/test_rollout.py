@@ -65,21 +65,10 @@ def test_recorded_positions(crowd):
                 assert not steps[ep, stats.arrival_step[ep, i] :, i].any()
 
 
-def ramp_steps(distance, tolerance, mu=0.5, increment=1.0, speed=1.5, dt=0.1):
-    """Steps for a robot aimed at its goal, accelerating by ``mu * increment`` per step up
-    to ``speed``, to come within ``tolerance``: a plain 1-d count."""
-    travelled, velocity, steps = 0.0, 0.0, 0
-    while distance - travelled > tolerance:
-        velocity = min(speed, velocity + mu * increment)
-        travelled += velocity * dt
-        steps += 1
-    return steps
-
-
 @pytest.mark.parametrize(
     "params", [EnvParams.train(), EnvParams.evaluation()], ids=["train", "evaluation"]
 )
-def test_lone_robot_arrival_time(params):
+def test_lone_robot_arrival_time(params, ramp_speeds):
     # Two robots 10 m apart (beyond sensing range), so each is alone: one aimed at its
     # goal, one facing 90 degrees away from it.
     env = NavigationEnv(
@@ -91,7 +80,7 @@ def test_lone_robot_arrival_time(params):
     stats, positions = jax.tree.map(np.asarray, run(jax.random.split(jax.random.key(1), 1)))
     assert stats.success[0] and not stats.collision[0]
     tol = params.goal_tolerance
-    expected = ramp_steps(6.0, tol)
+    expected = len(ramp_speeds(6.0, tol))
     assert expected == pytest.approx(6.0 / 1.5 / params.dt, abs=2)
     assert stats.arrival_step[0, 0] == expected
     # The turned robot first turns in at 1.5 rad/s (pi/2 takes ~10.5 steps, part of it
