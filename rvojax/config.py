@@ -41,6 +41,10 @@ class StageConfig:
       num_envs: environments in this stage (None: ``PPOConfig.num_envs``); e.g. more
         environments, hence larger and less noisy batches, once the crowd is large.
       lr_scale: multiplies every learning rate during this stage (fine-tuning).
+      env: simulator parameters of this stage (None: ``TrainConfig.env``), e.g. the
+        evaluation's virtual radius with collisions counted at body contact, so the
+        policy meets the states inside its safety margin that it meets when evaluated.
+        Its ``action_scale`` must equal ``TrainConfig.env``'s (the policy's ``mu``).
     """
 
     num_robots: int = 10
@@ -53,6 +57,7 @@ class StageConfig:
     random_size: float = 10.0
     num_envs: int | None = None
     lr_scale: float = 1.0
+    env: EnvParams | None = None
 
     def __post_init__(self) -> None:
         check_range("StageConfig", "num_robots", self.num_robots, 1, 256, integer=True)
@@ -73,6 +78,10 @@ class StageConfig:
             critic_lr=base.critic_lr * self.lr_scale,
             encoder_lr=base.encoder_lr * self.lr_scale,
         )
+
+    def env_params(self, base: EnvParams) -> EnvParams:
+        """The simulator parameters of this stage: its own, else ``base``."""
+        return base if self.env is None else self.env
 
     def scenario(self) -> Scenario:
         circle = CircleScenario(
@@ -162,6 +171,13 @@ class TrainConfig:
         )
         if self.max_minutes is not None:
             check_range("TrainConfig", "max_minutes", self.max_minutes, 0.0, low_open=True)
+        for index, stage in enumerate(self.stages):
+            if stage.env is not None and stage.env.action_scale != self.env.action_scale:
+                raise ConfigError(
+                    f"TrainConfig.stages[{index}].env.action_scale must equal "
+                    f"TrainConfig.env.action_scale ({self.env.action_scale}), got "
+                    f"{stage.env.action_scale}: the policy is evaluated with one mu"
+                )
 
     @property
     def total_iterations(self) -> int:
@@ -176,12 +192,24 @@ def default_config(**overrides: Any) -> TrainConfig:
     64 steps) at a higher, annealed learning rate; a smaller network (GRU 64, MLPs
     128x128); collided robots are removed from the episode with a -10 reward instead of
     restarting the whole episode; random scenario rotation; a third stage with 10-20
-    robots.
+    robots at half the learning rate, trained with the evaluation's safety margin.
     """
+    train_env = EnvParams.train(
+        reset_on_collision=False,
+        remove_collided=True,
+        reward=RewardParams(collision_penalty=-10.0),
+    )
+    # Stage 3 trains with the evaluation's virtual radius (margin 0.2 m) while a
+    # collision is still counted at the training distance (0.5 m), so the policy visits
+    # the states inside its safety margin that it meets when evaluated (with the
+    # training radius they were all collisions, and the policy crept into parked
+    # robots there), with the evaluation's goal tolerance and longer episodes, so the
+    # crowded last part of a 20-robot episode (near parked robots) is seen too.
+    stage3_env = train_env.replace(safety_margin=0.2, goal_tolerance=0.2, max_steps=200)
     stages = (
         StageConfig(num_robots=4, iterations=300),
-        StageConfig(num_robots=10, iterations=900),
-        StageConfig(num_robots=20, min_robots=10, iterations=1600),
+        StageConfig(num_robots=10, iterations=600),
+        StageConfig(num_robots=20, min_robots=10, iterations=1900, lr_scale=0.5, env=stage3_env),
     )
     ppo = PPOConfig(
         num_envs=8,
@@ -198,11 +226,7 @@ def default_config(**overrides: Any) -> TrainConfig:
     )
     values: dict[str, Any] = dict(
         name="default",
-        env=EnvParams.train(
-            reset_on_collision=False,
-            remove_collided=True,
-            reward=RewardParams(collision_penalty=-10.0),
-        ),
+        env=train_env,
         network=NetworkConfig(gru_hidden=64, actor_hidden=(128, 128), critic_hidden=(128, 128)),
         ppo=ppo,
         stages=stages,
@@ -233,11 +257,17 @@ def paper_config(**overrides: Any) -> TrainConfig:
 
 def smoke_config(**overrides: Any) -> TrainConfig:
     """A tiny run (seconds) exercising every code path: two stages, validation, checkpoints."""
+    env = overrides.get("env", EnvParams())
     values: dict[str, Any] = dict(
         name="smoke",
         network=NetworkConfig(gru_hidden=16, actor_hidden=(32,), critic_hidden=(32,)),
         ppo=PPOConfig(num_envs=4, rollout_steps=16, epochs=1, minibatches=2),
-        stages=(StageConfig(num_robots=2, iterations=2), StageConfig(num_robots=3, iterations=2)),
+        # The second stage has its own simulator settings (short episodes), so the
+        # tests see a stage switch the environment as well as the scenario.
+        stages=(
+            StageConfig(num_robots=2, iterations=2),
+            StageConfig(num_robots=3, iterations=2, env=env.replace(max_steps=8)),
+        ),
         validation=ValidationConfig(every=2, episodes=2, robots=(3,)),
         checkpoint_every=1,
     )

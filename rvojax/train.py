@@ -263,10 +263,11 @@ def train(
             stage = config.stages[stage_index]
             stage_ppo = stage.ppo(config.ppo)
             env = NavigationEnv(stage.scenario(), config.kappa)
-            iteration_fn = jax.jit(make_iteration(env, config.env, config.network, stage_ppo))
+            stage_env = stage.env_params(config.env)
+            iteration_fn = jax.jit(make_iteration(env, stage_env, config.network, stage_ppo))
             runner = init_runner(
                 env,
-                config.env,
+                stage_env,
                 stage_ppo,
                 train_state,
                 jax.random.fold_in(root_key, stage_index),
@@ -408,7 +409,9 @@ def _previous_stage_template(config: TrainConfig, stage_index: int, train_state)
     """A Runner shaped like the one saved at the end of stage ``stage_index - 1``."""
     prev = config.stages[max(stage_index - 1, 0)]
     env = NavigationEnv(prev.scenario(), config.kappa)
-    return init_runner(env, config.env, prev.ppo(config.ppo), train_state, jax.random.key(0))
+    return init_runner(
+        env, prev.env_params(config.env), prev.ppo(config.ppo), train_state, jax.random.key(0)
+    )
 
 
 def policy_from_params(config: TrainConfig, params: Any, name: str = "trained") -> Policy:

@@ -27,7 +27,7 @@ from rvojax.checkpoint import (
     save_policy,
     save_training_checkpoint,
 )
-from rvojax.config import smoke_config
+from rvojax.config import default_config, smoke_config
 from rvojax.networks import ActorCritic, NetworkConfig, init_params
 from rvojax.ppo import PPOConfig, init_runner, init_train_state
 
@@ -154,6 +154,14 @@ def test_shipped_policies(tmp_path, params, monkeypatch):
     assert ckpt.shipped_policies() == ["demo"]
     with pytest.raises(CheckpointError, match=r"no policy found at 'nope'.*\['demo'\]"):
         load_policy("nope")
+
+
+def test_shipped_default_comes_from_the_default_preset():
+    # README: the shipped policy is what `python train.py` (the default preset) produced.
+    policy = load_policy("default")
+    assert policy.config == default_config()
+    assert "validation" in policy.extra
+    assert policy.extra["iteration"] <= policy.config.total_iterations
 
 
 def test_missing_policy_lists_shipped_names(tmp_path):

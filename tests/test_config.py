@@ -21,6 +21,7 @@ from rvojax.config import (
 )
 from rvojax.networks import NetworkConfig
 from rvojax.ppo import PPOConfig
+from rvojax.serialization import from_dict, to_dict
 
 
 def test_presets_are_registered():
@@ -68,6 +69,12 @@ def test_default_and_smoke_presets():
     assert default.ppo.bootstrap_truncation
     assert default.total_iterations == sum(s.iterations for s in default.stages)
     assert default.max_minutes is not None and default.max_minutes > 0
+    # The last stage observes with the evaluation's virtual radius but still counts a
+    # collision at the training distance, so it visits states inside its safety margin.
+    last = default.stages[-1].env_params(default.env)
+    assert last.safety_margin == EnvParams.evaluation().safety_margin > default.env.safety_margin
+    assert last.collision_margin == default.env.collision_margin
+    assert last.action_scale == default.env.action_scale
     smoke = smoke_config()
     # A seconds-long run that still walks two stages, validates and checkpoints.
     assert len(smoke.stages) >= 2 and smoke.total_iterations <= 10
@@ -99,6 +106,17 @@ def test_stage_ppo_overrides():
         dataclasses.replace(tuned, num_envs=16, actor_lr=1e-3, critic_lr=2e-3, encoder_lr=3e-3)
         == base
     )
+
+
+def test_stage_env_overrides():
+    base = EnvParams.train()
+    assert StageConfig().env_params(base) is base
+    own = EnvParams.train(safety_margin=0.2, collision_margin=0.0)
+    assert StageConfig(env=own).env_params(base) is own
+    config = TrainConfig(env=base, stages=(StageConfig(2, 1), StageConfig(3, 1, env=own)))
+    assert from_dict(TrainConfig, to_dict(config)) == config
+    with pytest.raises(ConfigError, match=r"stages\[1\]\.env\.action_scale must equal"):
+        TrainConfig(env=base, stages=(StageConfig(), StageConfig(env=EnvParams(action_scale=1.0))))
 
 
 def test_total_iterations():

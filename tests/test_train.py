@@ -125,6 +125,10 @@ def test_smoke_end_to_end(reference):
             assert np.isfinite(r[key]), key
         assert r["update_epochs"] >= 1 and r["samples"] > 0
         assert r["env_steps"] == r["iteration"] * 4 * 16  # num_envs x rollout_steps
+    # Stage 2 runs its own simulator settings: 8-step episodes, so each of the 4
+    # environments ends at least two per 16-step rollout.
+    for r in iterations[2:]:
+        assert r["episodes"] >= 8 and r["mean_episode_length"] <= 8
     # Validation every 2 iterations (and at each stage end), on 3 robots.
     assert [v["iteration"] for v in validations] == [2, 4]
     for v in validations:

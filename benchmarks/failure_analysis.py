@@ -1,0 +1,110 @@
+"""What the failed episodes of the paper's protocol ran into.
+
+Replays one protocol setting (same episodes and seeds as ``eval.py``), finds the first
+body contact of every episode that ended in a collision, and prints one JSON object:
+the success rate, how many first contacts involved a robot that had already arrived
+(a parked robot, a static obstacle at its goal), the step and the distance from the
+scene centre of the contacts, and the two robots' speeds at contact.
+
+    python benchmarks/failure_analysis.py                          # default, circle, 20 robots
+    python benchmarks/failure_analysis.py --policy orca --scenario random --robots 14
+    python benchmarks/failure_analysis.py --safety-margin 0.3      # an evaluation probe
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import jax
+import numpy as np
+
+from rvojax.env import NavigationEnv
+from rvojax.evaluate import build_scenario, episode_keys, resolve_policy
+from rvojax.rollout import run_episodes
+
+BODY_CONTACT = 0.4  # two 0.2 m bodies touch (the protocol's collision distance)
+
+
+def first_contacts(
+    positions: np.ndarray, collided: np.ndarray, arrival_step: np.ndarray, dt: float
+) -> list[dict[str, float]]:
+    """The first robot-robot contact of every episode with a collision.
+
+    Args:
+      positions: ``(E, T + 1, N, 2)`` positions (m), row ``t`` after ``t`` steps.
+      collided: ``(E, N)`` per-robot collision flags.
+      arrival_step: ``(E, N)`` arrival step (0: never arrived).
+      dt: step length (s).
+    """
+    events = []
+    n = positions.shape[2]
+    for e in np.flatnonzero(collided.any(axis=1)):
+        p = positions[e]
+        distance = np.linalg.norm(p[:, :, None] - p[:, None], axis=-1) + np.eye(n) * 1e9
+        contacts = np.argwhere(distance <= BODY_CONTACT)
+        if len(contacts) == 0:  # a wall, not a robot
+            continue
+        t, i, j = contacts[0]
+        parked = [0 < arrival_step[e, k] <= t for k in (i, j)]
+        speed = [float(np.linalg.norm(p[t, k] - p[t - 1, k]) / dt) for k in (i, j)]
+        events.append(
+            dict(
+                step=int(t),
+                radius=float(np.linalg.norm(p[t, i])),
+                with_parked=bool(any(parked)),
+                faster=max(speed),
+                slower=min(speed),
+            )
+        )
+    return events
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policy", default="default", help="as eval.py --policy (one name)")
+    parser.add_argument("--scenario", default="circle", help="circle or random")
+    parser.add_argument("--robots", type=int, default=20, help="robots per episode")
+    parser.add_argument("--episodes", type=int, default=100, help="episodes (protocol: 100)")
+    parser.add_argument("--seed", type=int, default=0, help="episode seed (eval.py's --seed)")
+    parser.add_argument(
+        "--safety-margin", type=float, default=None, help="override R_c - body (m); a probe"
+    )
+    args = parser.parse_args()
+
+    policy = resolve_policy(args.policy)
+    params = policy.env_params
+    if args.safety_margin is not None:
+        params = params.replace(safety_margin=args.safety_margin)
+    env = NavigationEnv(build_scenario(args.scenario, args.robots), policy.kappa)
+    controller = policy.make_controller(policy.params)
+    keys = episode_keys(args.seed, args.scenario, args.robots, args.episodes)
+    run = jax.jit(lambda k: run_episodes(env, params, controller, k, record_positions=True))
+    stats, positions = jax.device_get(run(keys))
+    events = first_contacts(
+        np.asarray(positions), np.asarray(stats.collided), np.asarray(stats.arrival_step), params.dt
+    )
+    median = lambda key: float(np.median([e[key] for e in events])) if events else None
+    print(
+        json.dumps(
+            dict(
+                policy=args.policy,
+                scenario=args.scenario,
+                robots=args.robots,
+                episodes=args.episodes,
+                safety_margin=params.safety_margin,
+                success_rate=float(np.mean(stats.success)),
+                collision_episodes=int(np.sum(stats.collision)),
+                robot_contacts=len(events),
+                with_parked_robot=sum(e["with_parked"] for e in events),
+                median_step=median("step"),
+                median_radius_m=median("radius"),
+                median_faster_speed=median("faster"),
+                median_slower_speed=median("slower"),
+            )
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
