@@ -1,6 +1,6 @@
 """What the failed episodes of the paper's protocol ran into.
 
-Replays one protocol setting (same episodes and seeds as ``eval.py``), finds the first
+Replays one protocol setting (same episodes, seeds and chunking as ``eval.py``), finds the first
 body contact of every episode that ended in a collision, and prints one JSON object:
 the success rate, how many first contacts involved a robot that had already arrived
 (a parked robot, a static obstacle at its goal), the step and the distance from the
@@ -21,13 +21,15 @@ import numpy as np
 
 from rvojax.env import NavigationEnv
 from rvojax.evaluate import build_scenario, episode_keys, resolve_policy
-from rvojax.rollout import run_episodes
-
-BODY_CONTACT = 0.4  # two 0.2 m bodies touch (the protocol's collision distance)
+from rvojax.rollout import reset_episodes, run_from_states
 
 
 def first_contacts(
-    positions: np.ndarray, collided: np.ndarray, arrival_step: np.ndarray, dt: float
+    positions: np.ndarray,
+    collided: np.ndarray,
+    arrival_step: np.ndarray,
+    dt: float,
+    contact: float,
 ) -> list[dict[str, float]]:
     """The first robot-robot contact of every episode with a collision.
 
@@ -36,13 +38,14 @@ def first_contacts(
       collided: ``(E, N)`` per-robot collision flags.
       arrival_step: ``(E, N)`` arrival step (0: never arrived).
       dt: step length (s).
+      contact: centre distance counted as a collision (m).
     """
     events = []
     n = positions.shape[2]
     for e in np.flatnonzero(collided.any(axis=1)):
         p = positions[e]
         distance = np.linalg.norm(p[:, :, None] - p[:, None], axis=-1) + np.eye(n) * 1e9
-        contacts = np.argwhere(distance <= BODY_CONTACT)
+        contacts = np.argwhere(distance <= contact)
         if len(contacts) == 0:  # a wall, not a robot
             continue
         t, i, j = contacts[0]
@@ -76,13 +79,25 @@ def main() -> None:
     params = policy.env_params
     if args.safety_margin is not None:
         params = params.replace(safety_margin=args.safety_margin)
-    env = NavigationEnv(build_scenario(args.scenario, args.robots), policy.kappa)
+    scenario = build_scenario(args.scenario, args.robots)
+    env = NavigationEnv(scenario, policy.kappa)
     controller = policy.make_controller(policy.params)
     keys = episode_keys(args.seed, args.scenario, args.robots, args.episodes)
-    run = jax.jit(lambda k: run_episodes(env, params, controller, k, record_positions=True))
-    stats, positions = jax.device_get(run(keys))
+
+    def run(keys):
+        obs, state, act_keys = reset_episodes(env, params, keys)
+        return run_from_states(
+            env, params, controller, obs, state, act_keys, True, chunk_size=policy.chunk_size
+        )
+
+    stats, positions = jax.device_get(jax.jit(run)(keys))
+    contact = 2 * scenario.body_radius + params.collision_margin
     events = first_contacts(
-        np.asarray(positions), np.asarray(stats.collided), np.asarray(stats.arrival_step), params.dt
+        np.asarray(positions),
+        np.asarray(stats.collided),
+        np.asarray(stats.arrival_step),
+        params.dt,
+        contact,
     )
     median = lambda key: float(np.median([e[key] for e in events])) if events else None
     print(

@@ -42,8 +42,8 @@ class StageConfig:
         environments, hence larger and less noisy batches, once the crowd is large.
       lr_scale: multiplies every learning rate during this stage (fine-tuning).
       env: simulator parameters of this stage (None: ``TrainConfig.env``), e.g. the
-        evaluation's virtual radius with collisions counted at body contact, so the
-        policy meets the states inside its safety margin that it meets when evaluated.
+        evaluation's virtual radius, so the policy meets the states inside its safety
+        margin that it meets when evaluated.
         Its ``action_scale`` must equal ``TrainConfig.env``'s (the policy's ``mu``).
     """
 
@@ -199,13 +199,17 @@ def default_config(**overrides: Any) -> TrainConfig:
         remove_collided=True,
         reward=RewardParams(collision_penalty=-10.0),
     )
-    # Stage 3 trains with the evaluation's virtual radius (margin 0.2 m) while a
-    # collision is still counted at the training distance (0.5 m), so the policy visits
-    # the states inside its safety margin that it meets when evaluated (with the
-    # training radius they were all collisions, and the policy crept into parked
-    # robots there), with the evaluation's goal tolerance and longer episodes, so the
-    # crowded last part of a 20-robot episode (near parked robots) is seen too.
-    stage3_env = train_env.replace(safety_margin=0.2, goal_tolerance=0.2, max_steps=200)
+    # Stage 3 observes with the evaluation's virtual radius but still counts a collision
+    # at the training distance, so the policy visits (and learns to leave) the band
+    # inside its margin; with the training radius that band was always a collision, and
+    # at evaluation the policy crept into parked robots there. Longer episodes and the
+    # evaluation's goal tolerance let it see the crowded end of a 20-robot episode.
+    evaluation = EnvParams.evaluation()
+    stage3_env = train_env.replace(
+        safety_margin=evaluation.safety_margin,
+        goal_tolerance=evaluation.goal_tolerance,
+        max_steps=200,
+    )
     stages = (
         StageConfig(num_robots=4, iterations=300),
         StageConfig(num_robots=10, iterations=600),
