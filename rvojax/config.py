@@ -192,7 +192,8 @@ def default_config(**overrides: Any) -> TrainConfig:
     64 steps) at a higher, annealed learning rate; a smaller network (GRU 64, MLPs
     128x128); collided robots are removed from the episode with a -10 reward instead of
     restarting the whole episode; random scenario rotation; a third stage with 10-20
-    robots at half the learning rate, trained with the evaluation's safety margin.
+    robots at half the learning rate, trained with the evaluation's safety margin;
+    validation and the kept policies use a moving average of the parameters.
     """
     train_env = EnvParams.train(
         reset_on_collision=False,
@@ -227,6 +228,10 @@ def default_config(**overrides: Any) -> TrainConfig:
         total_iterations=sum(stage.iterations for stage in stages),
         target_kl=0.02,
         max_grad_norm=0.5,
+        # Validation scores, and the run keeps, a moving average of the parameters over
+        # about 50 iterations: with 8 x 64-step batches the learner's own parameters
+        # swing by about 0.1 in 20-robot success from one validation to the next.
+        ema_decay=0.98,
     )
     values: dict[str, Any] = dict(
         name="default",
@@ -265,7 +270,7 @@ def smoke_config(**overrides: Any) -> TrainConfig:
     values: dict[str, Any] = dict(
         name="smoke",
         network=NetworkConfig(gru_hidden=16, actor_hidden=(32,), critic_hidden=(32,)),
-        ppo=PPOConfig(num_envs=4, rollout_steps=16, epochs=1, minibatches=2),
+        ppo=PPOConfig(num_envs=4, rollout_steps=16, epochs=1, minibatches=2, ema_decay=0.5),
         # The second stage has its own simulator settings (short episodes), so the
         # tests see a stage switch the environment as well as the scenario.
         stages=(

@@ -69,6 +69,9 @@ class PPOConfig:
       bootstrap_truncation: bootstrap from the final observation at truncation (the
         authors' code does not).
       reward_scale: rewards are multiplied by this before learning.
+      ema_decay: per-iteration decay of an exponential moving average of the parameters
+        (Polyak averaging), the parameters that validation scores and a run ships; 0
+        keeps a copy of the learner's own parameters.
     """
 
     num_envs: int = 64
@@ -93,6 +96,7 @@ class PPOConfig:
     normalize_advantages: bool = True
     bootstrap_truncation: bool = True
     reward_scale: float = 1.0
+    ema_decay: float = 0.0
 
     def __post_init__(self) -> None:
         o = "PPOConfig"
@@ -115,6 +119,7 @@ class PPOConfig:
         check_range(o, "value_coef", self.value_coef, 0.0)
         check_range(o, "entropy_coef", self.entropy_coef, 0.0)
         check_range(o, "reward_scale", self.reward_scale, 0.0, low_open=True)
+        check_range(o, "ema_decay", self.ema_decay, 0.0, 1.0, high_open=True)
         if self.max_grad_norm is not None:
             check_range(o, "max_grad_norm", self.max_grad_norm, 0.0, low_open=True)
         if self.target_kl is not None:
@@ -180,11 +185,13 @@ class EpisodeCounters:
 
 @struct.dataclass
 class TrainState:
-    """Learner state: parameters and the optimiser states (one per Adam)."""
+    """Learner state: parameters, their moving average (``PPOConfig.ema_decay``) and the
+    optimiser states (one per Adam)."""
 
     params: Any
     opt_states: tuple[Any, ...]
     iteration: Array
+    ema_params: Any
 
 
 @struct.dataclass
@@ -246,6 +253,7 @@ def init_train_state(config: PPOConfig, params: Any) -> TrainState:
         params=params,
         opt_states=tuple(tx.init(params) for tx in optimizers),
         iteration=jnp.zeros((), jnp.int32),
+        ema_params=params,
     )
 
 
@@ -573,6 +581,11 @@ def make_batch(
     )
 
 
+def update_ema(average: Any, params: Any, decay: float) -> Any:
+    """One Polyak step ``decay * average + (1 - decay) * params`` (``decay`` 0: params)."""
+    return jax.tree.map(lambda a, p: decay * a + (1.0 - decay) * p, average, params)
+
+
 def make_iteration(
     env: NavigationEnv,
     env_params: EnvParams,
@@ -603,6 +616,9 @@ def make_iteration(
         )
         batch = make_batch(network, train_state.params, transitions, obs, config)
         train_state, metrics = update(network, config, optimizers, train_state, batch, k_update)
+        train_state = train_state.replace(
+            ema_params=update_ema(train_state.ema_params, train_state.params, config.ema_decay)
+        )
         acting = transitions.acting.astype(jnp.float32)
         metrics.update(
             episodes=counters.episodes,

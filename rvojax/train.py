@@ -57,7 +57,8 @@ class TrainingDiverged(RuntimeError):
 
 @dataclasses.dataclass
 class TrainResult:
-    """What :func:`train` returns."""
+    """What :func:`train` returns (``params``: the run's policy, i.e. the parameters'
+    moving average, which is the learner's own parameters when ``ema_decay`` is 0)."""
 
     run_dir: Path
     params: Any
@@ -288,7 +289,7 @@ def train(
                 dt = time.perf_counter() - t0
                 iteration_count += 1
                 if not all(np.all(np.isfinite(np.asarray(v))) for v in metrics.values()) or not (
-                    _finite(runner.train_state.params)
+                    _finite((runner.train_state.params, runner.train_state.ema_params))
                 ):
                     raise TrainingDiverged(
                         f"NaN/Inf at iteration {iteration_count} (stage {stage_index + 1}); "
@@ -316,14 +317,16 @@ def train(
                 last_in_stage = in_stage + 1 == stage.iterations
                 every = config.validation.every
                 if last_in_stage or (every and iteration_count % every == 0):
-                    results = validate(runner.train_state.params)
+                    # The moving average is the run's policy (the learner's own parameters
+                    # when ema_decay is 0).
+                    results = validate(runner.train_state.ema_params)
                     score = validation_score(results)
                     improved = score > best_score
                     if improved:
                         best_score = score
                         save_policy(
                             run_dir / "best",
-                            runner.train_state.params,
+                            runner.train_state.ema_params,
                             config,
                             extra={
                                 "iteration": iteration_count,
@@ -380,13 +383,13 @@ def train(
             train_state, env_steps = runner.train_state, runner.env_steps
         completed = True
         save_policy(
-            run_dir / "final", train_state.params, config, extra={"iteration": iteration_count}
+            run_dir / "final", train_state.ema_params, config, extra={"iteration": iteration_count}
         )
     except _StopRun:
         train_state = runner.train_state
         save_policy(
             run_dir / "final",
-            train_state.params,
+            train_state.ema_params,
             config,
             extra={"iteration": iteration_count, "stopped_early": True},
         )
@@ -394,7 +397,7 @@ def train(
         if bar is not None:
             bar.close()
         metrics_log.close()
-    return TrainResult(run_dir, train_state.params, iteration_count, best_score, completed)
+    return TrainResult(run_dir, train_state.ema_params, iteration_count, best_score, completed)
 
 
 class _StopRun(Exception):

@@ -19,8 +19,10 @@ from rvojax.ppo import (
     PPOConfig,
     Transition,
     compute_gae,
+    init_runner,
     init_train_state,
     make_batch,
+    make_iteration,
     make_optimizers,
     make_train,
     ppo_losses,
@@ -478,6 +480,28 @@ def test_make_train_is_deterministic(runs):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.parametrize("decay", [0.0, 0.75])
+def test_parameter_average_follows_the_learner(decay):
+    """Over two iterations the moving average is ``decay * average + (1 - decay) *
+    params`` by hand, starting from the initial parameters; decay 0 is the learner."""
+    config = dataclasses.replace(RUN_PPO, ema_decay=decay)
+    iteration = jax.jit(make_iteration(RUN_ENV, EnvParams.train(), TINY, config))
+    params = init_params(TINY, jax.random.key(3), KAPPA)
+    runner = init_runner(
+        RUN_ENV, EnvParams.train(), config, init_train_state(config, params), jax.random.key(4)
+    )
+    expected = [np.asarray(x, np.float64) for x in jax.tree.leaves(params)]
+    for _ in range(2):
+        runner, _ = iteration(runner)
+        learner = [np.asarray(x, np.float64) for x in jax.tree.leaves(runner.train_state.params)]
+        expected = [decay * e + (1 - decay) * p for e, p in zip(expected, learner, strict=True)]
+        average = jax.tree.leaves(runner.train_state.ema_params)
+        for got, want in zip(average, expected, strict=True):
+            np.testing.assert_allclose(np.asarray(got), want, rtol=1e-6, atol=1e-7)
+    moved = [not np.array_equal(a, b) for a, b in zip(expected, learner, strict=True)]
+    assert any(moved) == (decay > 0)
+
+
 # ------------------------------------------------------------------ validation
 
 
@@ -504,6 +528,8 @@ def test_make_train_is_deterministic(runs):
         ("target_kl", 0.0),
         ("reward_scale", 0.0),
         ("reward_scale", float("inf")),
+        ("ema_decay", 1.0),
+        ("ema_decay", -0.1),
     ],
 )
 def test_ppo_config_validation(field, value):

@@ -20,8 +20,15 @@ import numpy as np
 import pytest
 
 import rvojax.train as train_module
-from rvojax.checkpoint import load_policy, read_checkpoint_record, read_policy
+from rvojax.checkpoint import (
+    load_policy,
+    read_checkpoint_record,
+    read_policy,
+    restore_training_checkpoint,
+)
 from rvojax.config import TrainConfig, smoke_config
+from rvojax.networks import init_params
+from rvojax.ppo import init_train_state
 from rvojax.serialization import from_dict
 from rvojax.train import TrainingDiverged, build_parser, main, train
 
@@ -144,6 +151,24 @@ def test_smoke_end_to_end(reference):
     assert best.config == final.config == smoke_config()
     assert best.extra["iteration"] in (2, 4) and "validation" in best.extra
     assert final.extra == {"iteration": 4}
+
+
+def test_policies_hold_the_parameter_average(reference):
+    """The smoke preset averages parameters (ema_decay 0.5): the final policy is the
+    last checkpoint's moving average, not the learner's own parameters."""
+    run = reference[0]
+    config = smoke_config()
+    learner = init_train_state(
+        config.ppo, init_params(config.network, jax.random.key(0), config.kappa)
+    )
+    template = train_module._previous_stage_template(config, len(config.stages), learner)
+    runner, _ = restore_training_checkpoint(run / "checkpoints", template)
+    assert_same_params(final_params(run), jax.device_get(runner.train_state.ema_params))
+    own = jax.tree.leaves(jax.device_get(runner.train_state.params))
+    assert any(
+        not np.array_equal(a, b)
+        for a, b in zip(own, jax.tree.leaves(final_params(run)), strict=True)
+    )
 
 
 def test_resume_mid_stage_is_bit_exact(reference, runs):
