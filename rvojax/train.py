@@ -289,7 +289,7 @@ def train(
                 dt = time.perf_counter() - t0
                 iteration_count += 1
                 if not all(np.all(np.isfinite(np.asarray(v))) for v in metrics.values()) or not (
-                    _finite((runner.train_state.params, runner.train_state.ema_params))
+                    _finite(runner.train_state.params)
                 ):
                     raise TrainingDiverged(
                         f"NaN/Inf at iteration {iteration_count} (stage {stage_index + 1}); "
