@@ -4,7 +4,10 @@ Replays one protocol setting (same episodes, seeds and chunking as ``eval.py``),
 body contact of every episode that ended in a collision, and prints one JSON object:
 the success rate, how many first contacts involved a robot that had already arrived
 (a parked robot, a static obstacle at its goal), the step and the distance from the
-scene centre of the contacts, and the two robots' speeds at contact.
+scene centre of the contacts, the two robots' speeds at contact, and what the moving
+robot saw of the robot it hit in its last observation before the contact: whether that
+robot was among its ``kappa`` fed neighbours, ranked most dangerous, and whether the
+velocity it had commanded lay inside that robot's cone (``r_e > 0``).
 
     python benchmarks/failure_analysis.py                          # default, circle, 20 robots
     python benchmarks/failure_analysis.py --policy orca --scenario random --robots 14
@@ -17,10 +20,12 @@ import argparse
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from rvojax.env import NavigationEnv
 from rvojax.evaluate import build_scenario, episode_keys, resolve_policy
+from rvojax.observation import danger_rank, neighbour_terms
 from rvojax.rollout import reset_episodes, run_from_states
 
 
@@ -30,6 +35,9 @@ def first_contacts(
     arrival_step: np.ndarray,
     dt: float,
     contact: float,
+    rank: np.ndarray,
+    inverse_time: np.ndarray,
+    kappa: int,
 ) -> list[dict[str, float]]:
     """The first robot-robot contact of every episode with a collision.
 
@@ -39,6 +47,9 @@ def first_contacts(
       arrival_step: ``(E, N)`` arrival step (0: never arrived).
       dt: step length (s).
       contact: centre distance counted as a collision (m).
+      rank, inverse_time: ``(T, E, N, N)`` each ego's :func:`danger_rank` of every other
+        robot and its ``r_e`` toward it, in the observation after ``t`` steps.
+      kappa: neighbour slots fed to the policy.
     """
     events = []
     n = positions.shape[2]
@@ -50,6 +61,8 @@ def first_contacts(
             continue
         t, i, j = contacts[0]
         parked = [0 < arrival_step[e, k] <= t for k in (i, j)]
+        if parked[0] and not parked[1]:
+            i, j = j, i  # i is the robot that moved into the contact
         speed = [float(np.linalg.norm(p[t, k] - p[t - 1, k]) / dt) for k in (i, j)]
         events.append(
             dict(
@@ -58,6 +71,9 @@ def first_contacts(
                 with_parked=bool(any(parked)),
                 faster=max(speed),
                 slower=min(speed),
+                partner_fed=bool(rank[t - 1, e, i, j] < kappa),
+                partner_first=bool(rank[t - 1, e, i, j] == 0),
+                command_in_cone=bool(inverse_time[t - 1, e, i, j] > 0),
             )
         )
     return events
@@ -90,7 +106,38 @@ def main() -> None:
             env, params, controller, obs, state, act_keys, True, chunk_size=policy.chunk_size
         )
 
+    def observed(keys):
+        """Replays the same episodes (fixed length, no early exit) recording what each
+        robot's observation said about every other robot."""
+        n = args.robots
+        obs, state, act_keys = reset_episodes(env, params, keys)
+
+        def seen(state):
+            terms = neighbour_terms(
+                state.position, state.velocity, state.command, state.radius,
+                state.present(params), state.stopped, state.segment, state.segment_mask,
+                state.disc_position, state.disc_radius, state.disc_mask,
+                safety_margin=params.safety_margin, sensing_range=params.sensing_range,
+                disc_horizon=params.disc_horizon, segment_horizon=params.segment_horizon,
+                inverse_time_offset=params.inverse_time_offset,
+            )  # fmt: skip
+            rank = jnp.where(terms.valid, danger_rank(terms), terms.valid.shape[-1])
+            return rank[:, :n].astype(jnp.int16), terms.features[:, :n, 7]
+
+        def one_step(carry, t):
+            obs, state = carry
+            step_keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(act_keys)
+            action = jax.vmap(controller, in_axes=(0, 0, 0, None))(step_keys, obs, state, params)
+            obs, new_state, *_ = jax.vmap(env.step_env, in_axes=(0, 0, 0, None))(
+                step_keys, state, action, params
+            )
+            return (obs, new_state), jax.vmap(seen)(state)
+
+        _, out = jax.lax.scan(one_step, (obs, state), jnp.arange(params.max_steps))
+        return out
+
     stats, positions = jax.device_get(jax.jit(run)(keys))
+    rank, inverse_time = jax.device_get(jax.jit(observed)(keys))
     contact = 2 * scenario.body_radius + params.collision_margin
     events = first_contacts(
         np.asarray(positions),
@@ -98,6 +145,9 @@ def main() -> None:
         np.asarray(stats.arrival_step),
         params.dt,
         contact,
+        np.asarray(rank),
+        np.asarray(inverse_time),
+        policy.kappa,
     )
     median = lambda key: float(np.median([e[key] for e in events])) if events else None
     print(
@@ -116,6 +166,9 @@ def main() -> None:
                 median_radius_m=median("radius"),
                 median_faster_speed=median("faster"),
                 median_slower_speed=median("slower"),
+                partner_fed=sum(e["partner_fed"] for e in events),
+                partner_ranked_first=sum(e["partner_first"] for e in events),
+                command_in_partner_cone=sum(e["command_in_cone"] for e in events),
             )
         )
     )

@@ -8,9 +8,14 @@ For each network (the paper's size and rvojax's default) it measures, after comp
   the circle environments (policy forward + environment), and the network's achieved
   GFLOP/s in that rollout (forward FLOPs counted from the architecture);
 - ``matmul_gflops``: this machine's float32 matmul rate (2048^3, median), measured in the
-  same run, and the rollout's fraction of it.
+  same run, and the rollout's fraction of it;
+- per curriculum stage of the default preset (``"stage"`` rows), the seconds of one PPO
+  iteration in the steady state of training (the shipped policy's parameters, after
+  warm-up iterations, so robots arrive and slots fall idle as they do in a run), with
+  the preset's update (idle minibatches skipped) and, interleaved in the same run, the
+  previous one (4 minibatches, none skipped), and their ratio.
 
-    python benchmarks/train_throughput.py [--quick] [--paper-ppo]
+    python benchmarks/train_throughput.py [--quick] [--paper-ppo] [--no-stages]
 
 Prints one JSON object per line.
 """
@@ -27,6 +32,7 @@ import time
 
 import jax
 
+from rvojax.checkpoint import load_policy
 from rvojax.config import StageConfig, default_config, paper_config
 from rvojax.env import NavigationEnv
 from rvojax.networks import ActorCritic, NetworkConfig, init_params, param_count
@@ -98,7 +104,8 @@ def measure(name: str, config, robots: int, repeats: int, matmul: float, rollout
         "num_envs": config.ppo.num_envs,
         "rollout_steps": config.ppo.rollout_steps,
         "rollout_batch": f"{rollout_envs} envs x {robots} robots",
-        "update": f"{config.ppo.update_mode}, {config.ppo.epochs}x{config.ppo.minibatches}",
+        "update": f"{config.ppo.update_mode}, {config.ppo.epochs}x{config.ppo.minibatches}"
+        + (", idle skipped" if config.ppo.skip_idle_minibatches else ""),
         "samples_per_iteration": samples,
         "iteration_s": round(iteration_s, 3),
         "samples_per_s": round(samples / iteration_s),
@@ -112,6 +119,52 @@ def measure(name: str, config, robots: int, repeats: int, matmul: float, rollout
     }
 
 
+def measure_stages(config, repeats: int, warmup: int = 30) -> list[dict]:
+    """Steady-state iteration time of each stage, the preset's update against the
+    unskipped 4-minibatch one, timed alternately (medians) so machine noise hits both."""
+    params = load_policy("default").params
+    variants = {
+        "preset": config.ppo,
+        "no skipping, 4 minibatches": dataclasses.replace(
+            config.ppo, minibatches=4, skip_idle_minibatches=False
+        ),
+    }
+    rows = []
+    for index, stage in enumerate(config.stages):
+        env_params = stage.env_params(config.env)
+        env = NavigationEnv(stage.scenario(), config.kappa)
+        runners, iterations, times, samples = {}, {}, {}, {}
+        for name, ppo in variants.items():
+            ppo = stage.ppo(ppo)
+            iterations[name] = jax.jit(make_iteration(env, env_params, config.network, ppo))
+            runner = init_runner(
+                env, env_params, ppo, init_train_state(ppo, params), jax.random.key(index)
+            )
+            for _ in range(warmup):
+                runner, _ = iterations[name](runner)
+            runners[name], times[name], samples[name] = jax.block_until_ready(runner), [], []
+        for _ in range(max(repeats, 5) * 4):
+            for name in variants:
+                t0 = time.perf_counter()
+                runners[name], metrics = jax.block_until_ready(iterations[name](runners[name]))
+                times[name].append(time.perf_counter() - t0)
+                samples[name].append(float(metrics["samples"]))
+        median = {name: statistics.median(t) for name, t in times.items()}
+        slots = stage.ppo(config.ppo).num_envs * config.ppo.rollout_steps * stage.num_robots
+        rows.append(
+            {
+                "stage": index,
+                "robots": f"{stage.min_robots or stage.num_robots}-{stage.num_robots}",
+                "slots_per_iteration": slots,
+                "acting_fraction": round(statistics.mean(samples["preset"]) / slots, 3),
+                "iteration_s": {name: round(t, 3) for name, t in median.items()},
+                "speedup": round(median["no skipping, 4 minibatches"] / median["preset"], 2),
+                "timed_iterations": len(times["preset"]),
+            }
+        )
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repeats")
@@ -123,6 +176,9 @@ def main() -> None:
         "--paper-ppo",
         action="store_true",
         help="also time the paper-sized network under the authors' full-batch PPO (minutes)",
+    )
+    parser.add_argument(
+        "--no-stages", action="store_true", help="skip the per-stage steady-state timing"
     )
     args = parser.parse_args()
     repeats = 2 if args.quick else 5
@@ -142,6 +198,9 @@ def main() -> None:
     for name, config in runs:
         row = measure(name, config, args.robots, repeats, matmul, args.rollout_envs)
         print(json.dumps(row), flush=True)
+    if not args.no_stages:
+        for row in measure_stages(default, repeats):
+            print(json.dumps(row), flush=True)
     print(json.dumps({"matmul_gflops_end": round(matmul_gflops(), 1)}))
 
 

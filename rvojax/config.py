@@ -191,9 +191,11 @@ def default_config(**overrides: Any) -> TrainConfig:
     faster or better on a CPU (README "Deviations"): many small PPO iterations (8 envs x
     64 steps) at a higher, annealed learning rate; a smaller network (GRU 64, MLPs
     128x128); collided robots are removed from the episode with a -10 reward instead of
-    restarting the whole episode; random scenario rotation; a third stage with 10-20
-    robots at half the learning rate, trained with the evaluation's safety margin;
-    validation and the kept policies use a moving average of the parameters.
+    restarting the whole episode; random scenario rotation; a long third stage with 10-20
+    robots at half the learning rate, trained with the evaluation's safety margin, paid
+    for by skipping minibatches of idle robot slots; validation (100 episodes) and the
+    kept policies use a moving average of the parameters. On the 2-core reference machine
+    the 60-minute cap ends the run at about iteration 4,200 of 4,900.
     """
     train_env = EnvParams.train(
         reset_on_collision=False,
@@ -214,13 +216,14 @@ def default_config(**overrides: Any) -> TrainConfig:
     stages = (
         StageConfig(num_robots=4, iterations=300),
         StageConfig(num_robots=10, iterations=600),
-        StageConfig(num_robots=20, min_robots=10, iterations=1900, lr_scale=0.5, env=stage3_env),
+        StageConfig(num_robots=20, min_robots=10, iterations=4000, lr_scale=0.5, env=stage3_env),
     )
     ppo = PPOConfig(
         num_envs=8,
         rollout_steps=64,
         epochs=4,
         minibatches=4,
+        skip_idle_minibatches=True,
         actor_lr=1e-3,
         critic_lr=1e-3,
         encoder_lr=1e-3,
@@ -239,7 +242,7 @@ def default_config(**overrides: Any) -> TrainConfig:
         network=NetworkConfig(gru_hidden=64, actor_hidden=(128, 128), critic_hidden=(128, 128)),
         ppo=ppo,
         stages=stages,
-        validation=ValidationConfig(every=100),
+        validation=ValidationConfig(every=100, episodes=100),
         max_minutes=60.0,
     )
     values.update(overrides)

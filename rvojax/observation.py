@@ -219,16 +219,12 @@ def neighbour_terms(
     return NeighbourTerms(features=features, collision_time=time, distance=distance, valid=valid)
 
 
-def select_neighbours(terms: NeighbourTerms, kappa: int) -> tuple[Array, Array]:
-    """Keep the ``kappa`` most dangerous valid candidates in the paper's order.
+def danger_rank(terms: NeighbourTerms) -> Array:
+    """``(N, C)`` int: each candidate's place in the paper's order, 0 = most dangerous.
 
-    Candidates are sorted by ascending ``r_e``, ties by descending ``d`` (then by index,
-    for determinism), and the last ``kappa`` are kept, so the most dangerous neighbour is
-    in the last slot. Selection ranks each candidate with all-pairs comparisons and
-    scatters with a one-hot contraction: no sort, which is slow on CPU for tiny arrays.
-
-    Returns:
-      ``neighbours (N, K, 8)`` and ``mask (N, K)``; unused slots are zero and come first.
+    Candidates rank by descending ``r_e``, ties by ascending ``d`` (then by index, for
+    determinism); invalid candidates rank after every valid one. Computed with all-pairs
+    comparisons: no sort, which is slow on CPU for tiny arrays.
     """
     danger = jnp.where(terms.valid, terms.features[..., 7], -1.0)
     nearness = jnp.where(terms.valid, -terms.distance, -jnp.inf)
@@ -240,7 +236,20 @@ def select_neighbours(terms: NeighbourTerms, kappa: int) -> tuple[Array, Array]:
     more_dangerous = (d_k > d_j) | (
         (d_k == d_j) & ((n_k > n_j) | ((n_k == n_j) & (index[None, :] < index[:, None])))
     )
-    rank = jnp.sum(more_dangerous, axis=-1)  # (N, C), 0 = most dangerous
+    return jnp.sum(more_dangerous, axis=-1)
+
+
+def select_neighbours(terms: NeighbourTerms, kappa: int) -> tuple[Array, Array]:
+    """Keep the ``kappa`` most dangerous valid candidates in the paper's order.
+
+    Candidates are sorted by ascending ``r_e``, ties by descending ``d`` (see
+    :func:`danger_rank`), and the last ``kappa`` are kept, so the most dangerous neighbour
+    is in the last slot. Selection scatters by rank with a one-hot contraction.
+
+    Returns:
+      ``neighbours (N, K, 8)`` and ``mask (N, K)``; unused slots are zero and come first.
+    """
+    rank = danger_rank(terms)
     slot = kappa - 1 - rank
     # Ranks are a permutation, so each slot has at most one source; slots beyond the
     # candidate count (C < kappa) have none.

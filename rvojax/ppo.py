@@ -53,6 +53,12 @@ class PPOConfig:
         minibatches over the joint loss) or ``"paper"`` (the authors': full-batch policy
         steps with KL early stop, then value steps, separate Adams).
       epochs, minibatches: joint mode's passes and minibatches per pass.
+      skip_idle_minibatches: joint mode: each pass shuffles the acting samples (robots
+        still navigating) in front of the idle ones (empty slots, arrived or removed
+        robots) and skips the minibatches that hold no acting sample. Every acting sample
+        is still used once per pass, in minibatches of ``samples / minibatches`` slots;
+        a pass costs only as many minibatches as the acting samples fill, which in
+        crowded, varying-size stages is about 60 % of them.
       policy_iterations, value_iterations: paper mode's ``K_iter`` and ``H_iter``.
       actor_lr, critic_lr: Adam learning rates of the actor head (and log-std) and the
         critic head.
@@ -82,6 +88,7 @@ class PPOConfig:
     update_mode: str = "joint"
     epochs: int = 4
     minibatches: int = 4
+    skip_idle_minibatches: bool = False
     policy_iterations: int = 50
     value_iterations: int = 50
     actor_lr: float = 3e-4
@@ -417,32 +424,48 @@ def _joint_update(network, config, optimizers, train_state, batch, key):
         )
         return total, losses
 
-    def minibatch_step(carry, minibatch):
+    loss_names = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
+    zeros = {k: jnp.zeros(()) for k in loss_names}
+
+    def step(carry, minibatch):
         params, opt_state = carry
         grads, losses = jax.grad(loss_fn, has_aux=True)(params, minibatch)
         params, opt_state = _apply(tx, grads, opt_state, params)
         return (params, opt_state), losses
+
+    def minibatch_step(carry, minibatch):
+        if not config.skip_idle_minibatches:
+            carry, losses = step(carry, minibatch)
+            return carry, (losses, jnp.array(True))
+        # An all-idle minibatch would still move Adam's moments and the parameters.
+        has_samples = jnp.any(minibatch.weight > 0)
+        carry, losses = jax.lax.cond(
+            has_samples, step, lambda carry, _: (carry, zeros), carry, minibatch
+        )
+        return carry, (losses, has_samples)
 
     def epoch(carry, epoch_key):
         params, opt_state, stopped, epochs_done = carry
 
         def run(operand):
             params, opt_state = operand
-            order = jax.random.permutation(epoch_key, num)[: size * config.minibatches]
+            order = jax.random.permutation(epoch_key, num)
+            if config.skip_idle_minibatches:
+                # Stable sort: acting samples first, each group still randomly ordered.
+                order = order[jnp.argsort(batch.weight[order] <= 0, stable=True)]
+            order = order[: size * config.minibatches]
             shuffled = jax.tree.map(
                 lambda x: x[order].reshape((config.minibatches, size, *x.shape[1:])), batch
             )
-            (params, opt_state), losses = jax.lax.scan(
+            (params, opt_state), (losses, ran) = jax.lax.scan(
                 minibatch_step, (params, opt_state), shuffled
             )
-            return params, opt_state, jax.tree.map(jnp.mean, losses)
+            weight = ran.astype(jnp.float32)
+            mean = lambda x: jnp.sum(x * weight) / jnp.maximum(weight.sum(), 1.0)
+            return params, opt_state, jax.tree.map(mean, losses)
 
         def skip(operand):
             params, opt_state = operand
-            zeros = {
-                k: jnp.zeros(())
-                for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
-            }
             return params, opt_state, zeros
 
         params, opt_state, losses = jax.lax.cond(stopped, skip, run, (params, opt_state))

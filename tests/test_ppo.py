@@ -383,6 +383,50 @@ def test_joint_update_learning_rates_per_group(learner):
     assert float(metrics["value_loss"]) > 0 and np.isfinite(float(metrics["policy_loss"]))
 
 
+def test_skipping_idle_minibatches_changes_nothing_when_every_sample_acts(learner):
+    params, apply = learner
+    batch = _batch(np.random.default_rng(10), params, apply, size=64)
+    batch = batch.replace(weight=jnp.ones_like(batch.weight))
+    results = []
+    for skip in (False, True):
+        config = PPOConfig(epochs=2, minibatches=4, target_kl=None, skip_idle_minibatches=skip)
+        state = init_train_state(config, params)
+        results.append(_jit_update(config, params)(state, batch, jax.random.key(3))[0].params)
+    for a, b in zip(jax.tree.leaves(results[0]), jax.tree.leaves(results[1]), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_skipping_idle_minibatches_steps_on_the_acting_samples_only(learner):
+    """10 acting samples among 64 in minibatches of 16: with skipping, each epoch is one
+    optimiser step on those 10 samples (the reference: the same samples padded to one
+    minibatch of 16); without, each epoch takes four steps, three on idle minibatches."""
+    params, apply = learner
+    rng = np.random.default_rng(11)
+    batch = _batch(rng, params, apply, size=64)
+    acting = np.zeros(64, bool)
+    acting[rng.choice(64, 10, replace=False)] = True
+    batch = batch.replace(weight=jnp.asarray(acting, jnp.float32))
+    kept = np.concatenate([np.flatnonzero(acting), np.flatnonzero(~acting)[:6]])
+    reference_batch = jax.tree.map(lambda x: x[kept], batch)
+
+    def run(batch, minibatches, skip):
+        config = PPOConfig(
+            epochs=3, minibatches=minibatches, target_kl=None, skip_idle_minibatches=skip
+        )
+        state = init_train_state(config, params)
+        return _jit_update(config, params)(state, batch, jax.random.key(4))[0].params
+
+    skipped = run(batch, 4, True)
+    reference = run(reference_batch, 1, False)
+    for a, b in zip(jax.tree.leaves(skipped), jax.tree.leaves(reference), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+    not_skipped = run(batch, 4, False)
+    assert any(
+        not np.allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+        for a, b in zip(jax.tree.leaves(not_skipped), jax.tree.leaves(reference), strict=True)
+    )
+
+
 def test_paper_update_policy_iterations_and_kl_stop(learner):
     params, apply = learner
     rng = np.random.default_rng(9)
