@@ -57,8 +57,9 @@ class PPOConfig:
         still navigating) in front of the idle ones (empty slots, arrived or removed
         robots) and skips the minibatches that hold no acting sample. Every acting sample
         is still used once per pass, in minibatches of ``samples / minibatches`` slots;
-        a pass costs only as many minibatches as the acting samples fill, which in
-        crowded, varying-size stages is about 60 % of them.
+        a pass costs only as many minibatches as the acting samples fill (3 of 4 in the
+        default's 10-20-robot stage, where 53 % of the slots act: BENCHMARKS.md
+        section 2).
       policy_iterations, value_iterations: paper mode's ``K_iter`` and ``H_iter``.
       actor_lr, critic_lr: Adam learning rates of the actor head (and log-std) and the
         critic head.
