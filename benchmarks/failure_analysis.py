@@ -25,7 +25,7 @@ import numpy as np
 
 from rvojax.env import NavigationEnv
 from rvojax.evaluate import build_scenario, episode_keys, resolve_policy
-from rvojax.observation import danger_rank, neighbour_terms
+from rvojax.observation import danger_rank
 from rvojax.rollout import reset_episodes, run_from_states
 
 
@@ -113,14 +113,7 @@ def main() -> None:
         obs, state, act_keys = reset_episodes(env, params, keys)
 
         def seen(state):
-            terms = neighbour_terms(
-                state.position, state.velocity, state.command, state.radius,
-                state.present(params), state.stopped, state.segment, state.segment_mask,
-                state.disc_position, state.disc_radius, state.disc_mask,
-                safety_margin=params.safety_margin, sensing_range=params.sensing_range,
-                disc_horizon=params.disc_horizon, segment_horizon=params.segment_horizon,
-                inverse_time_offset=params.inverse_time_offset,
-            )  # fmt: skip
+            terms = env.neighbour_terms(state, params)
             rank = jnp.where(terms.valid, danger_rank(terms), terms.valid.shape[-1])
             return rank[:, :n].astype(jnp.int16), terms.features[:, :n, 7]
 

@@ -34,6 +34,7 @@ from rvojax import kinematics as kin
 from rvojax.observation import (
     NEIGHBOUR_DIM,
     PROPRIO_DIM,
+    NeighbourTerms,
     Observation,
     build_observation,
     desired_velocity,
@@ -292,6 +293,30 @@ class NavigationEnv:
             inverse_time_offset=params.inverse_time_offset,
         )
 
+    def neighbour_terms(
+        self, state: EnvState, params: EnvParams, command: Array | None = None
+    ) -> NeighbourTerms:
+        """RVO/VO terms of every robot in ``state`` against every candidate, judging
+        ``command`` (``(N, 2)`` m/s; None: ``state.command``, what the observation sees)."""
+        return neighbour_terms(
+            state.position,
+            state.velocity,
+            state.command if command is None else command,
+            state.radius,
+            state.present(params),
+            state.stopped,
+            state.segment,
+            state.segment_mask,
+            state.disc_position,
+            state.disc_radius,
+            state.disc_mask,
+            safety_margin=params.safety_margin,
+            sensing_range=params.sensing_range,
+            disc_horizon=params.disc_horizon,
+            segment_horizon=params.segment_horizon,
+            inverse_time_offset=params.inverse_time_offset,
+        )
+
     def reset(self, key: Array, params: EnvParams) -> tuple[Observation, EnvState]:
         """Draw a layout from the scenario and return ``(observation, state)``."""
         layout = self.scenario(key)
@@ -351,24 +376,7 @@ class NavigationEnv:
         command = jnp.where(acting[:, None], command, 0.0)
 
         # The reward judges the command against the cones of the pre-step state.
-        terms = neighbour_terms(
-            state.position,
-            state.velocity,
-            command,
-            state.radius,
-            state.present(params),
-            state.stopped,
-            state.segment,
-            state.segment_mask,
-            state.disc_position,
-            state.disc_radius,
-            state.disc_mask,
-            safety_margin=params.safety_margin,
-            sensing_range=params.sensing_range,
-            disc_horizon=params.disc_horizon,
-            segment_horizon=params.segment_horizon,
-            inverse_time_offset=params.inverse_time_offset,
-        )
+        terms = self.neighbour_terms(state, params, command)
         min_collision_time = jnp.min(terms.collision_time, axis=1, initial=jnp.inf)
 
         linear, angular = kin.omni_to_unicycle(
