@@ -41,6 +41,10 @@ Array = jax.Array
 
 POLICY_FILE = "policy.npz"
 POLICY_FORMAT = 1
+# Version of the training-checkpoint layout (the runner's leaves). 2: the learning-rate
+# anneal moved out of the optax state (rvojax.ppo.learning_rate_factor). Checkpoints
+# without the field are version 1.
+TRAINING_STATE_FORMAT = 2
 PACKAGE_POLICIES = Path(__file__).parent / "policies"
 
 
@@ -271,7 +275,7 @@ def save_training_checkpoint(
             int(step),
             args=ocp.args.Composite(
                 state=ocp.args.StandardSave(_to_storable(runner)),
-                record=ocp.args.JsonSave(record),
+                record=ocp.args.JsonSave({**record, "state_format": TRAINING_STATE_FORMAT}),
             ),
             force=True,
         )
@@ -306,7 +310,15 @@ def read_checkpoint_record(directory: str | os.PathLike) -> tuple[int, dict[str,
         raise CheckpointError(f"{path}/{step}: corrupt checkpoint record ({error})") from error
     finally:
         manager.close()
-    return step, restored["record"]
+    record = dict(restored["record"])
+    found = record.pop("state_format", 1)
+    if found != TRAINING_STATE_FORMAT:
+        raise CheckpointError(
+            f"{path}/{step}: training-state format {found}, this rvojax resumes format "
+            f"{TRAINING_STATE_FORMAT} only (the optimiser state's layout changed); start a new "
+            "run, or resume it with the rvojax version that wrote it"
+        )
+    return step, record
 
 
 def restore_training_checkpoint(directory: str | os.PathLike, template: Any) -> tuple[Any, dict]:

@@ -65,7 +65,9 @@ class PPOConfig:
         critic head.
       encoder_lr: learning rate of a shared encoder in joint mode (paper mode updates it
         in both phases, with each phase's rate).
-      anneal_lr: decay the learning rates linearly to 10% over ``total_iterations``.
+      anneal_lr: decay the learning rates linearly to 10% over ``total_iterations`` PPO
+        iterations (counted in iterations, not optimiser steps:
+        :func:`learning_rate_factor`).
       total_iterations: the schedule length for ``anneal_lr``.
       value_coef: weight of the value loss in joint mode.
       entropy_coef: weight of the entropy bonus.
@@ -213,11 +215,19 @@ class Runner:
     env_steps: Array
 
 
-def _lr_schedule(lr: float, config: PPOConfig, steps_per_iteration: int) -> optax.Schedule | float:
+def learning_rate_factor(config: PPOConfig, iteration: Array) -> Array:
+    """Multiplier of the base learning rates in PPO iteration ``iteration`` (0-based).
+
+    With ``anneal_lr``, linear from 1 to 0.1 over ``total_iterations``, then 0.1; else 1.
+    Indexed by the PPO iteration rather than by optimiser steps: skipped idle minibatches
+    and KL-stopped epochs take no step, so an optax schedule on Adam's step count lagged
+    behind (the run shipped on 2026-12-16 ended at 45 % of its learning rate where the
+    iteration schedule said 22 %).
+    """
     if not config.anneal_lr:
-        return lr
-    total = config.total_iterations * steps_per_iteration
-    return optax.linear_schedule(lr, 0.1 * lr, total)
+        return jnp.ones((), jnp.float32)
+    progress = jnp.clip(jnp.asarray(iteration, jnp.float32) / config.total_iterations, 0.0, 1.0)
+    return 1.0 - 0.9 * progress
 
 
 def _adam(lr: Any, config: PPOConfig) -> optax.GradientTransformation:
@@ -234,24 +244,21 @@ def make_optimizers(config: PPOConfig, params: Any) -> tuple[optax.GradientTrans
     """
     labels = param_labels(params)
     if config.update_mode == "joint":
-        steps = config.epochs * config.minibatches
         return (
             optax.multi_transform(
                 {
-                    "actor": _adam(_lr_schedule(config.actor_lr, config, steps), config),
-                    "critic": _adam(_lr_schedule(config.critic_lr, config, steps), config),
-                    "encoder": _adam(_lr_schedule(config.encoder_lr, config, steps), config),
+                    "actor": _adam(config.actor_lr, config),
+                    "critic": _adam(config.critic_lr, config),
+                    "encoder": _adam(config.encoder_lr, config),
                 },
                 labels,
             ),
         )
     actor_mask = jax.tree.map(lambda lab: lab in ("actor", "encoder"), labels)
     critic_mask = jax.tree.map(lambda lab: lab in ("critic", "encoder"), labels)
-    actor_lr = _lr_schedule(config.actor_lr, config, config.policy_iterations)
-    critic_lr = _lr_schedule(config.critic_lr, config, config.value_iterations)
     return (
-        optax.masked(_adam(actor_lr, config), actor_mask),
-        optax.masked(_adam(critic_lr, config), critic_mask),
+        optax.masked(_adam(config.actor_lr, config), actor_mask),
+        optax.masked(_adam(config.critic_lr, config), critic_mask),
     )
 
 
@@ -406,13 +413,19 @@ def ppo_losses(
     }
 
 
-def _apply(tx: optax.GradientTransformation, grads: Any, opt_state: Any, params: Any):
+def _apply(
+    tx: optax.GradientTransformation, grads: Any, opt_state: Any, params: Any, lr_factor: Array
+):
+    # Adam's update is linear in the learning rate and its moments do not depend on it,
+    # so scaling the update is the same as annealing the rate inside optax.
     updates, opt_state = tx.update(grads, opt_state, params)
+    updates = jax.tree.map(lambda u: lr_factor * u, updates)
     return optax.apply_updates(params, updates), opt_state
 
 
 def _joint_update(network, config, optimizers, train_state, batch, key):
     (tx,) = optimizers
+    lr_factor = learning_rate_factor(config, train_state.iteration)
     num = batch.weight.shape[0]
     size = num // config.minibatches
 
@@ -431,7 +444,7 @@ def _joint_update(network, config, optimizers, train_state, batch, key):
     def step(carry, minibatch):
         params, opt_state = carry
         grads, losses = jax.grad(loss_fn, has_aux=True)(params, minibatch)
-        params, opt_state = _apply(tx, grads, opt_state, params)
+        params, opt_state = _apply(tx, grads, opt_state, params, lr_factor)
         return (params, opt_state), losses
 
     def minibatch_step(carry, minibatch):
@@ -497,6 +510,7 @@ def _paper_update(network, config, optimizers, train_state, batch, key):
     del key  # full-batch: no shuffling
     actor_tx, critic_tx = optimizers
     actor_state, critic_state = train_state.opt_states
+    lr_factor = learning_rate_factor(config, train_state.iteration)
 
     def policy_loss(params):
         losses = ppo_losses(network, params, batch, config)
@@ -519,7 +533,7 @@ def _paper_update(network, config, optimizers, train_state, batch, key):
             if config.target_kl is not None
             else jnp.array(False)
         )
-        new_params, new_state = _apply(actor_tx, grads, opt_state, params)
+        new_params, new_state = _apply(actor_tx, grads, opt_state, params, lr_factor)
         params = jax.tree.map(lambda a, b: jnp.where(exceeded, a, b), params, new_params)
         opt_state = jax.tree.map(lambda a, b: jnp.where(exceeded, a, b), opt_state, new_state)
         return params, opt_state, i + (~exceeded).astype(jnp.int32), exceeded, losses
@@ -534,7 +548,7 @@ def _paper_update(network, config, optimizers, train_state, batch, key):
     def value_body(_, carry):
         params, opt_state = carry
         grads, _ = jax.grad(value_loss, has_aux=True)(params)
-        return _apply(critic_tx, grads, opt_state, params)
+        return _apply(critic_tx, grads, opt_state, params, lr_factor)
 
     params, critic_state = jax.lax.fori_loop(
         0, config.value_iterations, value_body, (params, critic_state)

@@ -345,6 +345,21 @@ def test_training_checkpoints_keep_the_latest_two(tmp_path, runners):
     assert record == {"step": 3} and int(restored.env_steps) == 300
 
 
+def test_training_checkpoint_of_an_older_state_format_is_refused(tmp_path, runners, monkeypatch):
+    """A checkpoint written before the optimiser-state layout changed (format 1, or no
+    format field at all) is refused by name, not restored into the wrong leaves."""
+    import rvojax.checkpoint as checkpoint
+
+    runner, template = runners
+    monkeypatch.setattr(checkpoint, "TRAINING_STATE_FORMAT", 1)
+    save_training_checkpoint(tmp_path / "old", 3, runner, {"stage": 0})
+    monkeypatch.setattr(checkpoint, "TRAINING_STATE_FORMAT", 2)
+    with pytest.raises(CheckpointError, match=r"training-state format 1.*format 2"):
+        read_checkpoint_record(tmp_path / "old")
+    with pytest.raises(CheckpointError, match="training-state format 1"):
+        restore_training_checkpoint(tmp_path / "old", template)
+
+
 def test_missing_and_corrupt_training_checkpoints(tmp_path, runners):
     runner, template = runners
     assert latest_checkpoint_step(tmp_path / "none") is None

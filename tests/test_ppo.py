@@ -21,6 +21,7 @@ from rvojax.ppo import (
     compute_gae,
     init_runner,
     init_train_state,
+    learning_rate_factor,
     make_batch,
     make_iteration,
     make_optimizers,
@@ -425,6 +426,52 @@ def test_skipping_idle_minibatches_steps_on_the_acting_samples_only(learner):
         not np.allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
         for a, b in zip(jax.tree.leaves(not_skipped), jax.tree.leaves(reference), strict=True)
     )
+
+
+def test_learning_rate_factor_by_hand():
+    config = PPOConfig(anneal_lr=True, total_iterations=10)
+    for iteration, expected in [(0, 1.0), (5, 0.55), (10, 0.1), (25, 0.1)]:
+        assert float(learning_rate_factor(config, jnp.asarray(iteration))) == pytest.approx(
+            expected
+        )
+    assert float(learning_rate_factor(PPOConfig(anneal_lr=False), jnp.asarray(7))) == 1.0
+
+
+@pytest.mark.parametrize("mode", ["joint", "paper"])
+def test_learning_rate_anneals_by_iteration_not_optimiser_step(learner, mode):
+    """A fresh optimiser (Adam step 0) at PPO iteration 5 of 10 steps with 55 % of the
+    rate. Adam's first step is ``-lr * g / (|g| + eps)``, so the parameter change is
+    exactly the unannealed one times 0.55. (A schedule on Adam's own step count, which
+    skipped minibatches and KL-stopped epochs leave behind, would give 1.)"""
+    params, apply = learner
+    batch = _batch(np.random.default_rng(12), params, apply, size=32)
+    steps = {}
+    for anneal in (False, True):
+        config = PPOConfig(
+            update_mode=mode,
+            epochs=1,
+            minibatches=1,
+            policy_iterations=1,
+            value_iterations=1,
+            target_kl=None,
+            anneal_lr=anneal,
+            total_iterations=10,
+            # Paper mode: the value phase would step the shared encoder again from
+            # parameters the first phase moved differently; freeze it to keep one step.
+            critic_lr=0.0 if mode == "paper" else 1e-3,
+        )
+        state = init_train_state(config, params).replace(iteration=jnp.asarray(5, jnp.int32))
+        new = _jit_update(config, params)(state, batch, jax.random.key(5))[0].params
+        steps[anneal] = [
+            np.asarray(b) - np.asarray(a)
+            for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(new), strict=True)
+        ]
+    moved = 0
+    for plain, annealed in zip(steps[False], steps[True], strict=True):
+        # atol: float32 rounding of parameters near 1 (the step itself is ~1e-3).
+        np.testing.assert_allclose(annealed, 0.55 * plain, rtol=1e-3, atol=2e-7)
+        moved += int(np.any(plain != 0))
+    assert moved > 0
 
 
 def test_paper_update_policy_iterations_and_kl_stop(learner):
