@@ -230,7 +230,7 @@ def learning_rate_factor(config: PPOConfig, iteration: Array) -> Array:
     return 1.0 - 0.9 * progress
 
 
-def _adam(lr: Any, config: PPOConfig) -> optax.GradientTransformation:
+def _adam(lr: float, config: PPOConfig) -> optax.GradientTransformation:
     clip = [optax.clip_by_global_norm(config.max_grad_norm)] if config.max_grad_norm else []
     return optax.chain(*clip, optax.adam(lr, eps=1e-5))
 

@@ -13,7 +13,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from rvojax import CircleScenario, EnvParams, NavigationEnv
-from rvojax.observation import desired_velocity, neighbour_terms
+from rvojax.observation import desired_velocity
 
 SLOTS, SEGS, DISCS = 6, 2, 2
 TRAIN = EnvParams.train()
@@ -25,26 +25,8 @@ _observe5 = jax.jit(_ENV5.observe)
 _observe3 = jax.jit(_ENV3.observe)
 
 
-@jax.jit
-def _terms(state, params):
-    return neighbour_terms(
-        state.position,
-        state.velocity,
-        state.command,
-        state.radius,
-        state.active,
-        state.stopped,
-        state.segment,
-        state.segment_mask,
-        state.disc_position,
-        state.disc_radius,
-        state.disc_mask,
-        safety_margin=params.safety_margin,
-        sensing_range=params.sensing_range,
-        disc_horizon=params.disc_horizon,
-        segment_horizon=params.segment_horizon,
-        inverse_time_offset=params.inverse_time_offset,
-    )
+# The environment's own state-to-arrays call (what step_env and the observation use).
+_terms = jax.jit(_ENV5.neighbour_terms)
 
 
 @pytest.fixture(scope="module")
