@@ -462,7 +462,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="continue the run in DIR from its latest checkpoint, with its "
         "stored config (bit-exact on CPU)",
     )
-    parser.add_argument("--seed", type=int, default=None, help="PRNG seed (preset: 0)")
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="PRNG seed of the run (preset value: 1 for default, 0 for the others)",
+    )
     parser.add_argument(
         "--max-minutes",
         type=float,
