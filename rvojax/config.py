@@ -238,9 +238,9 @@ def default_config(**overrides: Any) -> TrainConfig:
     )
     values: dict[str, Any] = dict(
         name="default",
-        # Seed 1, not 0: of the two seeds run with this recipe it scored higher on the
-        # validation episodes (0.965 against 0.94, 10/20 robots); the seed-0 run is
-        # reported beside it (BENCHMARKS.md section 3), as is the spread this implies.
+        # Seed 1, not 0: of the seeds run with this recipe it scored highest on the
+        # validation episodes (0.965; seeds 0 and 2: 0.94 and 0.875, 10/20 robots). The
+        # other runs and the spread they imply are in BENCHMARKS.md section 3.
         seed=1,
         env=train_env,
         network=NetworkConfig(gru_hidden=64, actor_hidden=(128, 128), critic_hidden=(128, 128)),

@@ -221,8 +221,8 @@ def learning_rate_factor(config: PPOConfig, iteration: Array) -> Array:
     With ``anneal_lr``, linear from 1 to 0.1 over ``total_iterations``, then 0.1; else 1.
     Indexed by the PPO iteration rather than by optimiser steps: skipped idle minibatches
     and KL-stopped epochs take no step, so an optax schedule on Adam's step count lagged
-    behind (the run shipped on 2026-12-16 ended at 45 % of its learning rate where the
-    iteration schedule said 22 %).
+    behind (a run of the default preset ended at 45 % of its learning rate where the
+    iteration schedule said 22 %; BENCHMARKS.md section 3).
     """
     if not config.anneal_lr:
         return jnp.ones((), jnp.float32)

@@ -466,7 +466,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--seed",
         type=int,
         default=None,
-        help="PRNG seed of the run (preset value: 1 for default, 0 for the others)",
+        help="PRNG seed of the run (preset value: "
+        + ", ".join(f"{name} {factory().seed}" for name, factory in sorted(PRESETS.items()))
+        + ")",
     )
     parser.add_argument(
         "--max-minutes",
