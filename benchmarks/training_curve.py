@@ -31,11 +31,24 @@ def main() -> None:
     if not curve:
         parser.error(f"{log} holds no validation record")
     robots = sorted({n for point in curve for n in point["robots"]})
-    print("| iteration | wall (min) | " + " | ".join(f"success {n}" for n in robots) + " |")
-    print("| ---: | ---: | " + " | ".join("---:" for _ in robots) + " |")
+    # With candidate selection, the seed of the learner each validation scored.
+    selections = [r["selection"] for r in records if "selection" in r]
+    seeds = selections[-1]["seeds"] if selections else None
+    columns = ["iteration", "wall (min)"] + (["seed"] if seeds else [])
+    columns += [f"success {n}" for n in robots]
+    print("| " + " | ".join(columns) + " |")
+    print("| " + " | ".join("---:" for _ in columns) + " |")
     for point in curve:
         cells = [f"{point['robots'].get(n, float('nan')):.2f}" for n in robots]
+        if seeds:
+            cells.insert(0, str(seeds[point["candidate"]]))
         print(f"| {point['iteration']} | {point['wall_s'] / 60:.1f} | " + " | ".join(cells) + " |")
+    for selection in selections:
+        scores = ", ".join(
+            f"seed {seed} {score:.3f}"
+            for seed, score in zip(selection["seeds"], selection["scores"], strict=True)
+        )
+        print(f"\nselection: {scores}; continued seed {selection['seeds'][selection['chosen']]}")
     for n, target in TARGETS.items():
         hit = next((p for p in curve if p["robots"].get(n, 0.0) >= target), None)
         when = f"{hit['wall_s'] / 60:.1f} min (iteration {hit['iteration']})" if hit else "never"

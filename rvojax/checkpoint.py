@@ -221,7 +221,7 @@ def load_policy(path_or_name: str | os.PathLike = "default") -> Policy:
 # ------------------------------------------------------------------ training checkpoints
 
 
-def _checkpoint_manager(directory: Path, keep: int = 2, read_only: bool = False):
+def _checkpoint_manager(directory: Path, keep: int | None = 2, read_only: bool = False):
     import orbax.checkpoint as ocp
 
     options = ocp.CheckpointManagerOptions(
@@ -264,12 +264,17 @@ def _from_storable(template: Any, storable: dict[str, Any]) -> Any:
 
 
 def save_training_checkpoint(
-    directory: str | os.PathLike, step: int, runner: Any, record: dict[str, Any]
+    directory: str | os.PathLike,
+    step: int,
+    runner: Any,
+    record: dict[str, Any],
+    keep: int | None = 2,
 ) -> None:
-    """Save the full training state at ``step`` under ``directory`` (keeps the last 2)."""
+    """Save the full training state at ``step`` under ``directory``, keeping the latest
+    ``keep`` steps (None: all of them)."""
     import orbax.checkpoint as ocp
 
-    manager = _checkpoint_manager(Path(directory))
+    manager = _checkpoint_manager(Path(directory), keep=keep)
     try:
         manager.save(
             int(step),
@@ -295,14 +300,19 @@ def latest_checkpoint_step(directory: str | os.PathLike) -> int | None:
         manager.close()
 
 
-def read_checkpoint_record(directory: str | os.PathLike) -> tuple[int, dict[str, Any]]:
-    """``(step, record)`` of the latest training checkpoint (config and progress)."""
+def read_checkpoint_record(
+    directory: str | os.PathLike, step: int | None = None
+) -> tuple[int, dict[str, Any]]:
+    """``(step, record)`` of the training checkpoint ``step`` (None: the latest)."""
     import orbax.checkpoint as ocp
 
     path = Path(directory)
-    step = latest_checkpoint_step(path)
     if step is None:
-        raise CheckpointError(f"{path}: no training checkpoint found")
+        step = latest_checkpoint_step(path)
+        if step is None:
+            raise CheckpointError(f"{path}: no training checkpoint found")
+    elif not (path / str(step)).is_dir():
+        raise CheckpointError(f"{path}: no training checkpoint {step}")
     manager = _checkpoint_manager(path, read_only=True)
     try:
         restored = manager.restore(step, args=ocp.args.Composite(record=ocp.args.JsonRestore()))
@@ -321,13 +331,16 @@ def read_checkpoint_record(directory: str | os.PathLike) -> tuple[int, dict[str,
     return step, record
 
 
-def restore_training_checkpoint(directory: str | os.PathLike, template: Any) -> tuple[Any, dict]:
-    """Restore the latest training state into the structure of ``template`` (a Runner
-    built from the same config). Returns ``(runner, record)``."""
+def restore_training_checkpoint(
+    directory: str | os.PathLike, template: Any, step: int | None = None
+) -> tuple[Any, dict]:
+    """Restore the training state of checkpoint ``step`` (None: the latest) into the
+    structure of ``template`` (a Runner built from the same config, or whatever pytree
+    was saved). Returns ``(state, record)``."""
     import orbax.checkpoint as ocp
 
     path = Path(directory)
-    step, record = read_checkpoint_record(path)
+    step, record = read_checkpoint_record(path, step)
     storable = _to_storable(template)
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), storable)
     manager = _checkpoint_manager(path, read_only=True)

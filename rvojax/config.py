@@ -132,6 +132,40 @@ class ValidationConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class SelectionConfig:
+    """Candidate selection: train several learners through the first curriculum stages
+    and continue only the one that validates best.
+
+    Candidate ``c`` is exactly the run of seed ``TrainConfig.seed + c`` up to the end of
+    stage ``stages`` (its parameters, optimiser states and environments are drawn from
+    that seed), so a selected candidate continues as that seed's own run would.
+
+    Attributes:
+      candidates: learners trained through the first ``stages`` stages (1: no selection,
+        the plain curriculum).
+      stages: how many leading curriculum stages the candidates run before the
+        validation at the end of the last of them picks one (the highest mean success,
+        the first on a tie). Needs at least one stage after it.
+    """
+
+    candidates: int = 1
+    stages: int = 1
+
+    def __post_init__(self) -> None:
+        check_range("SelectionConfig", "candidates", self.candidates, 1, 64, integer=True)
+        check_range("SelectionConfig", "stages", self.stages, 1, 10**3, integer=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class Leg:
+    """One stretch of a run: curriculum stage ``stage`` trained by candidate
+    ``candidate`` (None: by the candidate the selection chose)."""
+
+    candidate: int | None
+    stage: int
+
+
+@dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """A whole training run.
 
@@ -143,6 +177,7 @@ class TrainConfig:
       ppo: PPO hyperparameters.
       stages: the curriculum, walked in order.
       validation: periodic evaluation (selects the best checkpoint).
+      selection: candidate learners trained through the first stages, the best continued.
       kappa: neighbour slots in the observation.
       checkpoint_every: save the full training state every this many iterations.
       max_minutes: stop (with a final checkpoint) after this wall time; None: no limit.
@@ -155,6 +190,7 @@ class TrainConfig:
     ppo: PPOConfig = PPOConfig()
     stages: tuple[StageConfig, ...] = (StageConfig(4, 50), StageConfig(10, 200))
     validation: ValidationConfig = ValidationConfig()
+    selection: SelectionConfig = SelectionConfig()
     kappa: int = 5
     checkpoint_every: int = 20
     max_minutes: float | None = None
@@ -179,9 +215,40 @@ class TrainConfig:
                     f"{stage.env.action_scale}: the policy is evaluated with one mu"
                 )
 
+        if self.selection.candidates > 1:
+            if self.selection.stages >= len(self.stages):
+                raise ConfigError(
+                    f"TrainConfig.selection.stages must be in [1, {len(self.stages) - 1}] "
+                    f"(at least one of the {len(self.stages)} stages must follow the "
+                    f"selection), got {self.selection.stages}"
+                )
+            if self.stages[self.selection.stages - 1].iterations == 0:
+                raise ConfigError(
+                    f"TrainConfig.stages[{self.selection.stages - 1}].iterations must be >= 1: "
+                    "the selection validates the candidates at the end of that stage"
+                )
+            last_seed = self.seed + self.selection.candidates - 1
+            if last_seed > 2**32 - 1:
+                raise ConfigError(
+                    f"TrainConfig.seed + selection.candidates - 1 must be <= {2**32 - 1} "
+                    f"(candidate c runs seed seed + c), got {last_seed}"
+                )
+
+    @property
+    def legs(self) -> tuple[Leg, ...]:
+        """The run in order: every candidate through the selection stages, then the
+        chosen one through the rest (without selection: the stages, by candidate 0)."""
+        if self.selection.candidates == 1:
+            return tuple(Leg(0, s) for s in range(len(self.stages)))
+        chosen = self.selection.stages
+        return tuple(
+            Leg(c, s) for c in range(self.selection.candidates) for s in range(chosen)
+        ) + tuple(Leg(None, s) for s in range(chosen, len(self.stages)))
+
     @property
     def total_iterations(self) -> int:
-        return sum(stage.iterations for stage in self.stages)
+        """PPO iterations of the whole run, every candidate counted."""
+        return sum(self.stages[leg.stage].iterations for leg in self.legs)
 
 
 def default_config(**overrides: Any) -> TrainConfig:
@@ -238,15 +305,17 @@ def default_config(**overrides: Any) -> TrainConfig:
     )
     values: dict[str, Any] = dict(
         name="default",
-        # Seed 1, not 0: of the seeds run with this recipe it scored highest on the
-        # validation episodes (0.965; seeds 0 and 2: 0.94 and 0.875, 10/20 robots). The
-        # other runs and the spread they imply are in BENCHMARKS.md section 3.
-        seed=1,
+        seed=0,
         env=train_env,
         network=NetworkConfig(gru_hidden=64, actor_hidden=(128, 128), critic_hidden=(128, 128)),
         ppo=ppo,
         stages=stages,
         validation=ValidationConfig(every=100, episodes=100),
+        # Three learners (seeds 0, 1, 2) through stages 1-2, the best by validation
+        # continued: single runs of this recipe differ widely (circle 20 robots 0.69 to
+        # 0.91 for seeds 2, 0, 1), and their order at the end of stage 2 was their final
+        # order (BENCHMARKS.md section 3). Stages 1-2 take about 7.5 of the 60 minutes.
+        selection=SelectionConfig(candidates=3, stages=2),
         max_minutes=60.0,
     )
     values.update(overrides)

@@ -148,8 +148,9 @@ def plot_metrics(
 def validation_curve(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """The validation points of a training metrics log (``metrics.jsonl`` records).
 
-    Returns one ``{"iteration", "wall_s", "robots": {n: success_rate}}`` dict per
-    validation, in log order (a resumed run's log continues the same iteration count).
+    Returns one ``{"iteration", "wall_s", "candidate", "robots": {n: success_rate}}``
+    dict per validation, in log order (a resumed run's log continues the same iteration
+    count; ``candidate`` is the learner validated, 0 in a run without selection).
     """
     curve = []
     for record in records:
@@ -160,6 +161,7 @@ def validation_curve(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any
             {
                 "iteration": int(record["iteration"]),
                 "wall_s": float(record["wall_s"]),
+                "candidate": int(record.get("candidate", 0)),
                 "robots": {int(n): _finite(v.get("success_rate")) for n, v in validation.items()},
             }
         )
@@ -173,6 +175,10 @@ def plot_training_curve(
     dpi: int = 120,
 ) -> Figure | Path:
     """Validation success rate versus wall-clock minutes, one line per robot number.
+
+    In a run with candidate selection the line breaks wherever the validated learner
+    changes (a grey rule marks each change, labelled with the learner that follows), so
+    no segment joins one candidate's score to another's.
 
     Args:
       records: the JSON records of a run's ``metrics.jsonl``.
@@ -190,14 +196,33 @@ def plot_training_curve(
     robot_numbers = sorted({n for point in curve for n in point["robots"]})
     colors = plt.get_cmap("tab10")(np.arange(len(robot_numbers)))
     fig, ax = plt.subplots(figsize=(6.4, 3.6), constrained_layout=True)
+    learners = [point["candidate"] for point in curve]
+    starts = [0] + [i for i in range(1, len(curve)) if learners[i] != learners[i - 1]]
+    spans = list(zip(starts, [*starts[1:], len(curve)], strict=True))
     for color, n in zip(colors, robot_numbers, strict=True):
-        success = [point["robots"].get(n, math.nan) for point in curve]
-        ax.plot(minutes, success, marker="o", markersize=3, color=color, label=f"{n} robots")
+        success = np.array([point["robots"].get(n, math.nan) for point in curve])
+        for index, (lo, hi) in enumerate(spans):
+            ax.plot(
+                minutes[lo:hi],
+                success[lo:hi],
+                marker="o",
+                markersize=3,
+                color=color,
+                label=f"{n} robots" if index == 0 else None,
+            )
         if targets and n in targets:
             ax.axhline(targets[n], color=color, linestyle=":", linewidth=1)
+    if len(spans) > 1:
+        for lo, _ in spans:
+            # Between the last validation of one learner and the first of the next.
+            x = minutes[lo] if lo == 0 else 0.5 * (minutes[lo - 1] + minutes[lo])
+            if lo:
+                ax.axvline(x, color="0.6", linewidth=0.8)
+            ax.text(x, 1.09, f" candidate {learners[lo] + 1}", fontsize=7, va="top", color="0.4")
     ax.set_xlabel("wall time (min)")
     ax.set_ylabel("validation success rate")
-    ax.set_ylim(-0.02, 1.02)
+    # Room above the curves for the candidates' labels.
+    ax.set_ylim(-0.02, 1.1 if len(spans) > 1 else 1.02)
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
     return _finish(fig, path, dpi)

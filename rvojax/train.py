@@ -3,11 +3,16 @@
 ``python train.py`` (or ``python -m rvojax.train``) runs the ``default`` preset into
 ``runs/default``. The jitted work is one PPO iteration (:func:`rvojax.ppo.make_iteration`);
 this module walks the curriculum stages around it on the host, so it can log, validate,
-checkpoint and stop at any iteration. A run directory holds::
+checkpoint and stop at any iteration. With ``TrainConfig.selection`` it first walks the
+leading stages once per candidate learner (seeds ``seed``, ``seed + 1``, ...) and continues
+only the one that validates best at their end (:attr:`TrainConfig.legs` is the order).
+A run directory holds::
 
     config.json          the full TrainConfig
     metrics.jsonl        one JSON object per iteration, plus validation records
     checkpoints/<it>/    orbax: the whole training state (resume is bit-exact)
+    candidates/<c>/      with candidate selection: each candidate's learner at the end of
+                         the selection stages, the chosen one continued from here
     best/policy.npz      the policy with the best validation score so far
     final/policy.npz     the policy at the end of the run
 """
@@ -18,6 +23,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -39,7 +45,7 @@ from rvojax.checkpoint import (
     save_policy,
     save_training_checkpoint,
 )
-from rvojax.config import PRESETS, TrainConfig, preset
+from rvojax.config import PRESETS, Leg, TrainConfig, preset
 from rvojax.env import EnvParams, NavigationEnv
 from rvojax.networks import ActorCritic, init_params
 from rvojax.ppo import Runner, init_runner, init_train_state, make_iteration
@@ -214,8 +220,12 @@ def train(
     """
     run_dir = Path(run_dir)
     checkpoints = run_dir / "checkpoints"
-    start_stage, start_in_stage, done_iterations = 0, 0, 0
+    legs = config.legs
+    selecting = config.selection.candidates > 1
+    start_leg, start_in_leg, done_iterations = 0, 0, 0
     best_score, elapsed_before, record = -math.inf, 0.0, None
+    # Validation scores of the candidates that have finished the selection stages.
+    scores: list[float] = []
     if resume:
         _, record = read_checkpoint_record(checkpoints)
         stored = from_dict(TrainConfig, record["config"])
@@ -224,7 +234,11 @@ def train(
                 f"{run_dir}: the checkpoint was written by a different config; resume with "
                 "the stored config (python train.py --resume DIR, without other options)"
             )
-        start_stage, start_in_stage = record["stage"], record["stage_iteration"]
+        # Records written before candidate selection existed count stages, which were
+        # then the legs.
+        start_leg = record.get("leg", record.get("stage"))
+        start_in_leg = record.get("leg_iteration", record.get("stage_iteration"))
+        scores = list(record.get("candidate_scores", []))
         done_iterations, elapsed_before = record["iteration"], record["wall_s"]
         best_score = record["best_score"] if record["best_score"] is not None else -math.inf
     else:
@@ -236,9 +250,11 @@ def train(
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.json").write_text(json.dumps(to_dict(config), indent=2))
 
+    _lock_run(run_dir)
+    if resume:
+        _drop_records_after(run_dir / "metrics.jsonl", done_iterations)
     metrics_log = _MetricsLog(run_dir / "metrics.jsonl", tensorboard)
     validate = make_validator(config)
-    root_key = jax.random.key(config.seed)
     total = config.total_iterations
     wall_start = time.perf_counter() - elapsed_before
     bar = None
@@ -247,42 +263,68 @@ def train(
 
         bar = tqdm(total=total, initial=done_iterations, unit="it", dynamic_ncols=True)
 
-    params = init_params(config.network, jax.random.fold_in(root_key, 10**6), config.kappa)
-    train_state = init_train_state(config.ppo, params)
-    env_steps = jnp.zeros((), jnp.int32)
-    if record is not None and start_in_stage == 0:
-        # The checkpoint closed a stage: carry its learner into the next one.
-        restored, _ = restore_training_checkpoint(
-            checkpoints, _previous_stage_template(config, start_stage, train_state)
-        )
+    if not selecting:
+        chosen = 0
+    else:
+        chosen = _chosen_candidate(scores) if len(scores) == config.selection.candidates else None
+    train_state, env_steps = None, jnp.zeros((), jnp.int32)
+    if record is not None and start_in_leg == 0:
+        # The checkpoint closed a leg: carry its learner (and the run's step count) on.
+        template = _leg_template(config, legs[start_leg - 1], _fresh_train_state(config, 0))
+        restored, _ = restore_training_checkpoint(checkpoints, template)
         train_state, env_steps, record = restored.train_state, restored.env_steps, None
     iteration_count = done_iterations
     completed = False
     runner = None
+    learner = chosen  # the learner of the last leg, also when all legs are done already
+    # One compiled iteration per stage, shared by the candidates.
+    stage_programs: dict[int, tuple[NavigationEnv, Callable]] = {}
     try:
-        for stage_index in range(start_stage, len(config.stages)):
-            stage = config.stages[stage_index]
+        for leg_index in range(start_leg, len(legs)):
+            leg = legs[leg_index]
+            learner = chosen if leg.candidate is None else leg.candidate
+            learner_key = jax.random.key(config.seed + learner)
+            stage = config.stages[leg.stage]
             stage_ppo = stage.ppo(config.ppo)
-            env = NavigationEnv(stage.scenario(), config.kappa)
             stage_env = stage.env_params(config.env)
-            iteration_fn = jax.jit(make_iteration(env, stage_env, config.network, stage_ppo))
+            if leg.stage not in stage_programs:
+                env = NavigationEnv(stage.scenario(), config.kappa)
+                program = jax.jit(make_iteration(env, stage_env, config.network, stage_ppo))
+                stage_programs[leg.stage] = env, program
+            env, iteration_fn = stage_programs[leg.stage]
+            if leg.stage == 0 or train_state is None:
+                train_state = _fresh_train_state(config, learner)
+            if (
+                record is None
+                and leg.candidate is None
+                and legs[leg_index - 1].candidate is not None
+            ):
+                train_state, _ = restore_training_checkpoint(
+                    run_dir / "candidates", train_state, step=chosen
+                )
             runner = init_runner(
                 env,
                 stage_env,
                 stage_ppo,
                 train_state,
-                jax.random.fold_in(root_key, stage_index),
+                jax.random.fold_in(learner_key, leg.stage),
                 env_steps,
             )
-            first = start_in_stage if stage_index == start_stage else 0
+            first = start_in_leg if leg_index == start_leg else 0
             if record is not None:
                 runner, _ = restore_training_checkpoint(checkpoints, runner)
                 record = None
-            log(
-                f"stage {stage_index + 1}/{len(config.stages)}: circle x{stage.num_robots} "
-                f"(random fraction {stage.random_fraction}), {stage.iterations} iterations"
+            who = (
+                f", candidate {learner + 1}/{config.selection.candidates} "
+                f"(seed {config.seed + learner})"
+                if selecting
+                else ""
             )
-            for in_stage in range(first, stage.iterations):
+            log(
+                f"stage {leg.stage + 1}/{len(config.stages)}: circle x{stage.num_robots} "
+                f"(random fraction {stage.random_fraction}), {stage.iterations} iterations{who}"
+            )
+            for in_leg in range(first, stage.iterations):
                 t0 = time.perf_counter()
                 runner, metrics = iteration_fn(runner)
                 metrics = jax.device_get(metrics)
@@ -292,12 +334,13 @@ def train(
                     _finite(runner.train_state.params)
                 ):
                     raise TrainingDiverged(
-                        f"NaN/Inf at iteration {iteration_count} (stage {stage_index + 1}); "
+                        f"NaN/Inf at iteration {iteration_count} (stage {leg.stage + 1}); "
                         f"stopping. The last good checkpoint in {checkpoints} is kept."
                     )
-                entry = _iteration_record(metrics, stage_index, stage.num_robots)
+                entry = _iteration_record(metrics, leg.stage, stage.num_robots)
                 robot_steps = stage_ppo.num_envs * stage_ppo.rollout_steps * stage.num_robots
                 entry.update(
+                    candidate=learner,
                     iteration=iteration_count,
                     wall_s=round(time.perf_counter() - wall_start, 3),
                     env_steps=int(runner.env_steps),
@@ -307,16 +350,17 @@ def train(
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix(
-                        stage=stage_index + 1,
+                        stage=leg.stage + 1,
+                        **({"cand": learner + 1} if selecting else {}),
                         succ=_fmt(entry["success_rate"]),
                         coll=_fmt(entry["collision_rate"]),
                         rew=f"{entry['mean_reward']:.3f}",
                         sps=f"{entry['robot_steps_per_s']:.0f}",
                         best=_fmt(best_score if best_score > -math.inf else None),
                     )
-                last_in_stage = in_stage + 1 == stage.iterations
+                last_in_leg = in_leg + 1 == stage.iterations
                 every = config.validation.every
-                if last_in_stage or (every and iteration_count % every == 0):
+                if last_in_leg or (every and iteration_count % every == 0):
                     # The moving average is the run's policy (the learner's own parameters
                     # when ema_decay is 0).
                     results = validate(runner.train_state.ema_params)
@@ -330,6 +374,8 @@ def train(
                             config,
                             extra={
                                 "iteration": iteration_count,
+                                "candidate": learner,
+                                "seed": config.seed + learner,
                                 "validation": results,
                                 "score": score,
                             },
@@ -337,6 +383,7 @@ def train(
                     metrics_log.write(
                         {
                             "iteration": iteration_count,
+                            "candidate": learner,
                             "wall_s": round(time.perf_counter() - wall_start, 3),
                             "validation": results,
                             "score": score,
@@ -350,12 +397,46 @@ def train(
                     (bar.write if bar is not None else log)(
                         message + (" (best)" if improved else "")
                     )
+                if (
+                    last_in_leg
+                    and leg.candidate is not None
+                    and leg.stage + 1 == config.selection.stages
+                    and selecting
+                ):
+                    # Kept before the checkpoint that records the score, so a resumed run
+                    # always finds the learners it may choose.
+                    save_training_checkpoint(
+                        run_dir / "candidates",
+                        learner,
+                        runner.train_state,
+                        {"seed": config.seed + learner, "score": score},
+                        keep=None,
+                    )
+                    scores.append(score)
+                    if len(scores) == config.selection.candidates:
+                        chosen = _chosen_candidate(scores)
+                        metrics_log.write(
+                            {
+                                "iteration": iteration_count,
+                                "wall_s": round(time.perf_counter() - wall_start, 3),
+                                "selection": {
+                                    "scores": scores,
+                                    "seeds": [config.seed + c for c in range(len(scores))],
+                                    "chosen": chosen,
+                                },
+                            }
+                        )
+                        (bar.write if bar is not None else log)(
+                            f"[it {iteration_count}] selected candidate {chosen + 1} (seed "
+                            f"{config.seed + chosen}) of scores "
+                            + ", ".join(f"{s:.3f}" for s in scores)
+                        )
                 out_of_time = config.max_minutes is not None and (
                     time.perf_counter() - wall_start > 60.0 * config.max_minutes
                 )
                 stop_here = max_iterations is not None and iteration_count >= max_iterations
                 if (
-                    last_in_stage
+                    last_in_leg
                     or iteration_count % config.checkpoint_every == 0
                     or (out_of_time or stop_here)
                 ):
@@ -365,8 +446,9 @@ def train(
                         runner,
                         {
                             "config": to_dict(config),
-                            "stage": stage_index if not last_in_stage else stage_index + 1,
-                            "stage_iteration": in_stage + 1 if not last_in_stage else 0,
+                            "leg": leg_index + 1 if last_in_leg else leg_index,
+                            "leg_iteration": 0 if last_in_leg else in_leg + 1,
+                            "candidate_scores": scores,
                             "iteration": iteration_count,
                             "wall_s": time.perf_counter() - wall_start,
                             "best_score": best_score if best_score > -math.inf else None,
@@ -383,7 +465,10 @@ def train(
             train_state, env_steps = runner.train_state, runner.env_steps
         completed = True
         save_policy(
-            run_dir / "final", train_state.ema_params, config, extra={"iteration": iteration_count}
+            run_dir / "final",
+            train_state.ema_params,
+            config,
+            extra={"iteration": iteration_count, "candidate": learner},
         )
     except _StopRun:
         train_state = runner.train_state
@@ -391,12 +476,13 @@ def train(
             run_dir / "final",
             train_state.ema_params,
             config,
-            extra={"iteration": iteration_count, "stopped_early": True},
+            extra={"iteration": iteration_count, "candidate": learner, "stopped_early": True},
         )
     finally:
         if bar is not None:
             bar.close()
         metrics_log.close()
+        _unlock_run(run_dir)
     return TrainResult(run_dir, train_state.ema_params, iteration_count, best_score, completed)
 
 
@@ -408,12 +494,86 @@ def _fmt(x: float | None) -> str:
     return "-" if x is None else f"{x:.2f}"
 
 
-def _previous_stage_template(config: TrainConfig, stage_index: int, train_state) -> Runner:
-    """A Runner shaped like the one saved at the end of stage ``stage_index - 1``."""
-    prev = config.stages[max(stage_index - 1, 0)]
-    env = NavigationEnv(prev.scenario(), config.kappa)
+LOCK_FILE = ".lock"
+
+
+def _lock_run(run_dir: Path) -> None:
+    """Claim ``run_dir`` for this process (its PID in ``run_dir/.lock``): a second
+    process training the same directory would interleave its log with this one's and
+    race it for checkpoint steps. A lock whose process is gone (killed) is taken over."""
+    path = run_dir / LOCK_FILE
+    while True:
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                owner = int(path.read_text().strip() or 0)
+            except (OSError, ValueError):
+                owner = 0
+            if owner and owner != os.getpid() and _process_alive(owner):
+                raise ConfigError(
+                    f"{run_dir} is being trained by process {owner}; wait for it or stop it "
+                    f"(if no such run is going on, delete {path})"
+                ) from None
+            path.unlink(missing_ok=True)
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        return
+
+
+def _unlock_run(run_dir: Path) -> None:
+    path = run_dir / LOCK_FILE
+    try:
+        if int(path.read_text().strip()) == os.getpid():
+            path.unlink()
+    except (OSError, ValueError):
+        pass
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, owned by another user
+        return True
+    return True
+
+
+def _drop_records_after(path: Path, iteration: int) -> None:
+    """Drop the log records of iterations after the checkpoint a run resumes from: a run
+    killed between checkpoints logged iterations that the resumed run repeats. Rewritten
+    through a temporary file, so an interruption leaves the old log whole."""
+    if not path.is_file():
+        return
+    lines = path.read_text().splitlines(keepends=True)
+    kept = [line for line in lines if json.loads(line).get("iteration", 0) <= iteration]
+    if len(kept) == len(lines):
+        return
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(kept))
+    tmp.replace(path)
+
+
+def _chosen_candidate(scores: list[float]) -> int:
+    """The candidate with the highest selection score (the first of equals)."""
+    return int(np.argmax(scores))
+
+
+def _fresh_train_state(config: TrainConfig, candidate: int):
+    """Candidate ``candidate``'s initial learner: drawn from seed ``seed + candidate``
+    exactly as a run of that seed draws its own."""
+    key = jax.random.fold_in(jax.random.key(config.seed + candidate), 10**6)
+    return init_train_state(config.ppo, init_params(config.network, key, config.kappa))
+
+
+def _leg_template(config: TrainConfig, leg: Leg, train_state) -> Runner:
+    """A Runner shaped like the one saved at the end of ``leg``."""
+    stage = config.stages[leg.stage]
+    env = NavigationEnv(stage.scenario(), config.kappa)
     return init_runner(
-        env, prev.env_params(config.env), prev.ppo(config.ppo), train_state, jax.random.key(0)
+        env, stage.env_params(config.env), stage.ppo(config.ppo), train_state, jax.random.key(0)
     )
 
 
@@ -466,7 +626,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--seed",
         type=int,
         default=None,
-        help="PRNG seed of the run (preset value: "
+        help="PRNG seed of the run; with candidate selection (config field selection, on "
+        "in the default preset) the candidates run seeds SEED, SEED+1, ... (preset value: "
         + ", ".join(f"{name} {factory().seed}" for name, factory in sorted(PRESETS.items()))
         + ")",
     )

@@ -11,6 +11,8 @@ import pytest
 from rvojax import CircleScenario, ConfigError, EnvParams, MixtureScenario, RandomScenario
 from rvojax.config import (
     PRESETS,
+    Leg,
+    SelectionConfig,
     StageConfig,
     TrainConfig,
     ValidationConfig,
@@ -67,7 +69,13 @@ def test_default_and_smoke_presets():
     default = default_config()
     assert default.ppo.update_mode == "joint" and default.ppo.normalize_advantages
     assert default.ppo.bootstrap_truncation
-    assert default.total_iterations == sum(s.iterations for s in default.stages)
+    # Three candidates (seeds 0-2) through stages 1-2, the chosen one through stage 3;
+    # each learner's learning-rate schedule spans its own 4,900 iterations.
+    assert (default.seed, default.selection) == (0, SelectionConfig(candidates=3, stages=2))
+    per_learner = sum(s.iterations for s in default.stages)
+    assert default.ppo.total_iterations == per_learner
+    selection = sum(s.iterations for s in default.stages[:2])
+    assert default.total_iterations == per_learner + 2 * selection
     assert default.max_minutes is not None and default.max_minutes > 0
     # The last stage observes with the evaluation's virtual radius but still counts a
     # collision at the training distance, so it visits states inside its safety margin.
@@ -122,6 +130,47 @@ def test_stage_env_overrides():
 def test_total_iterations():
     config = TrainConfig(stages=(StageConfig(2, 3), StageConfig(3, 0), StageConfig(4, 5)))
     assert config.total_iterations == 8
+    selecting = dataclasses.replace(config, selection=SelectionConfig(candidates=4, stages=1))
+    assert selecting.total_iterations == 4 * 3 + 0 + 5
+
+
+def test_legs_walk_candidates_then_the_chosen_one():
+    stages = (StageConfig(2, 3), StageConfig(3, 4), StageConfig(4, 5))
+    assert TrainConfig(stages=stages).legs == (Leg(0, 0), Leg(0, 1), Leg(0, 2))
+    config = TrainConfig(stages=stages, selection=SelectionConfig(candidates=2, stages=2))
+    assert config.legs == (Leg(0, 0), Leg(0, 1), Leg(1, 0), Leg(1, 1), Leg(None, 2))
+    assert from_dict(TrainConfig, to_dict(config)) == config
+    # A stored config from before selection existed reads as no selection.
+    stored = to_dict(TrainConfig(stages=stages))
+    del stored["selection"]
+    assert from_dict(TrainConfig, stored).selection == SelectionConfig()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "pattern"),
+    [
+        (dict(candidates=0), r"SelectionConfig.candidates.*\[1, 64\]"),
+        (dict(candidates=65), "candidates"),
+        (dict(candidates=1.5), "candidates"),
+        (dict(stages=0), "SelectionConfig.stages"),
+    ],
+)
+def test_selection_config_validation(kwargs, pattern):
+    with pytest.raises(ConfigError, match=pattern):
+        SelectionConfig(**kwargs)
+
+
+def test_selection_needs_a_stage_after_it():
+    stages = (StageConfig(2, 1), StageConfig(3, 1))
+    with pytest.raises(ConfigError, match=r"selection.stages must be in \[1, 1\].*got 2"):
+        TrainConfig(stages=stages, selection=SelectionConfig(candidates=2, stages=2))
+    with pytest.raises(ConfigError, match=r"stages\[0\].iterations must be >= 1"):
+        TrainConfig(
+            stages=(StageConfig(2, 0), StageConfig(3, 1)),
+            selection=SelectionConfig(candidates=2, stages=1),
+        )
+    # Without candidates the field is unused and not checked against the stages.
+    TrainConfig(stages=stages, selection=SelectionConfig(candidates=1, stages=5))
 
 
 @pytest.mark.parametrize(

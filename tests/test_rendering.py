@@ -147,6 +147,31 @@ def test_validation_curve_extracts_points_in_order():
     assert math.isnan(curve[0]["robots"][20])  # no episode finished: undefined, not 0
 
 
+def test_training_curve_of_a_selection_run_breaks_between_learners():
+    """Candidates 0, 1 and 2 validated in turn, then candidate 1 continued: each robot
+    number's line is drawn in four pieces, none spanning two learners."""
+    records = []
+    for index, (it, learner) in enumerate([(1, 0), (2, 0), (3, 1), (4, 1), (5, 2), (6, 1)]):
+        records.append(
+            {
+                "iteration": it,
+                "wall_s": 60.0 * it,
+                "candidate": learner,
+                "validation": {"10": {"success_rate": 0.1 * index}},
+            }
+        )
+    records.insert(5, {"iteration": 5, "wall_s": 300.0, "selection": {"chosen": 1}})
+    curve = rendering.validation_curve(records)
+    assert [p["candidate"] for p in curve] == [0, 0, 1, 1, 2, 1]
+    assert rendering.validation_curve(training_log())[0]["candidate"] == 0
+    fig = rendering.plot_training_curve(records)
+    lines = [line for line in fig.axes[0].lines if line.get_marker() == "o"]  # not the rules
+    pieces = sorted(tuple(np.round(line.get_xdata(), 6)) for line in lines)
+    assert pieces == [(1.0, 2.0), (3.0, 4.0), (5.0,), (6.0,)]
+    labels = [t.get_text().strip() for t in fig.axes[0].texts]
+    assert labels == ["candidate 1", "candidate 2", "candidate 3", "candidate 2"]
+
+
 def test_plot_training_curve_writes_png(tmp_path):
     path = rendering.plot_training_curve(training_log(), tmp_path / "curve.png", {10: 0.99})
     width, height = png_size(path)

@@ -25,12 +25,14 @@ from rvojax.checkpoint import (
     read_checkpoint_record,
     read_policy,
     restore_training_checkpoint,
+    save_training_checkpoint,
 )
-from rvojax.config import TrainConfig, smoke_config
+from rvojax.config import Leg, SelectionConfig, TrainConfig, smoke_config
 from rvojax.networks import init_params
 from rvojax.ppo import init_train_state
 from rvojax.serialization import from_dict
 from rvojax.train import TrainingDiverged, build_parser, main, train
+from rvojax.validation import ConfigError
 
 SMOKE = ["--preset", "smoke", "--no-progress"]
 ROOT = Path(__file__).resolve().parent.parent
@@ -54,7 +56,7 @@ def read_metrics(run):
     lines = (run / "metrics.jsonl").read_text().splitlines()
     records = [json.loads(line) for line in lines]
     assert all(isinstance(r, dict) for r in records)
-    iterations = [r for r in records if "validation" not in r]
+    iterations = [r for r in records if "validation" not in r and "selection" not in r]
     validations = [r for r in records if "validation" in r]
     return iterations, validations
 
@@ -146,11 +148,14 @@ def test_smoke_end_to_end(reference):
     # Checkpoints (the last two) and both policies.
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["3", "4"]
     step, record = read_checkpoint_record(run / "checkpoints")
-    assert step == 4 and record["iteration"] == 4 and record["stage"] == 2
+    assert step == 4 and record["iteration"] == 4 and record["leg"] == 2
     best, final = load_policy(run), load_policy(run / "final")
     assert best.config == final.config == smoke_config()
     assert best.extra["iteration"] in (2, 4) and "validation" in best.extra
-    assert final.extra == {"iteration": 4}
+    assert final.extra == {"iteration": 4, "candidate": 0}
+    assert best.extra["candidate"] == 0 and best.extra["seed"] == 0
+    assert all(r["candidate"] == 0 for r in iterations + validations)
+    assert not (run / "candidates").exists()  # no selection, nothing extra kept
 
 
 def test_policies_hold_the_parameter_average(reference):
@@ -161,7 +166,7 @@ def test_policies_hold_the_parameter_average(reference):
     learner = init_train_state(
         config.ppo, init_params(config.network, jax.random.key(0), config.kappa)
     )
-    template = train_module._previous_stage_template(config, len(config.stages), learner)
+    template = train_module._leg_template(config, config.legs[-1], learner)
     runner, _ = restore_training_checkpoint(run / "checkpoints", template)
     assert_same_params(final_params(run), jax.device_get(runner.train_state.ema_params))
     own = jax.tree.leaves(jax.device_get(runner.train_state.params))
@@ -179,8 +184,12 @@ def test_resume_mid_stage_is_bit_exact(reference, runs):
     assert code == 0, err
     assert "stopped after 1 iterations" in out
     step, record = read_checkpoint_record(run / "checkpoints")
-    assert (step, record["stage"], record["stage_iteration"]) == (1, 0, 1)
-    assert read_policy(run / "final")[2] == {"iteration": 1, "stopped_early": True}
+    assert (step, record["leg"], record["leg_iteration"]) == (1, 0, 1)
+    assert read_policy(run / "final")[2] == {
+        "iteration": 1,
+        "candidate": 0,
+        "stopped_early": True,
+    }
     code, out, err = run_main(["--resume", run, "--no-progress"])
     assert code == 0, err
     assert "finished after 4 iterations" in out
@@ -189,13 +198,30 @@ def test_resume_mid_stage_is_bit_exact(reference, runs):
     assert_same_history(run, reference[0])
 
 
+def test_resume_after_a_kill_between_checkpoints(reference, runs):
+    """A run killed after logging iterations its last checkpoint does not hold: the
+    resumed run drops those records and logs them again, once."""
+    run = runs / "killed"
+    code, _, err = run_main([*SMOKE, "--out", run, "--max-iterations", 1])
+    assert code == 0, err
+    log = run / "metrics.jsonl"
+    lines = log.read_text().splitlines()
+    # What iteration 2 would have written before the kill (not checkpointed).
+    ghost = {**json.loads(lines[0]), "iteration": 2, "mean_reward": 123.0}
+    log.write_text("\n".join([*lines, json.dumps(ghost)]) + "\n")
+    code, _, err = run_main(["--resume", run, "--no-progress"])
+    assert code == 0, err
+    assert_same_history(run, reference[0])
+    assert_same_params(final_params(run), final_params(reference[0]))
+
+
 def test_resume_at_stage_boundary_is_bit_exact(reference, stopped_at_boundary):
     run, _, result, messages = stopped_at_boundary
     assert not result.completed and result.iterations == 2 and result.run_dir == run
     assert 0.0 <= result.best_score <= 1.0
     assert any("stage 1/2" in m for m in messages)
     step, record = read_checkpoint_record(run / "checkpoints")
-    assert (step, record["stage"], record["stage_iteration"]) == (2, 1, 0)
+    assert (step, record["leg"], record["leg_iteration"]) == (2, 1, 0)
     code, out, err = run_main(["--resume", run, "--no-progress"])
     assert code == 0, err
     assert "stage 2/2" in out and "stage 1/2" not in out  # stage 1 is not rerun
@@ -210,6 +236,151 @@ def test_time_limit_stops_with_a_checkpoint(runs):
     assert "time limit" in out and "stopped after 1 iterations" in out
     assert read_checkpoint_record(run / "checkpoints")[0] == 1
     assert read_policy(run / "final")[2]["stopped_early"]
+
+
+def test_resume_of_a_record_that_counts_stages(reference, runs, stopped_at_boundary):
+    """Checkpoints written before candidate selection recorded ``stage`` and
+    ``stage_iteration`` (then the same as legs); they still resume bit-exactly."""
+    run = runs / "old-record"
+    shutil.copytree(stopped_at_boundary[1], run)
+    step, record = read_checkpoint_record(run / "checkpoints")
+    config = smoke_config()
+    template = train_module._leg_template(
+        config, config.legs[0], train_module._fresh_train_state(config, 0)
+    )
+    runner, _ = restore_training_checkpoint(run / "checkpoints", template)
+    old = {k: v for k, v in record.items() if k not in ("leg", "leg_iteration", "candidate_scores")}
+    old.update(stage=record["leg"], stage_iteration=record["leg_iteration"])
+    shutil.rmtree(run / "checkpoints" / str(step))
+    save_training_checkpoint(run / "checkpoints", step, runner, old)
+    code, out, err = run_main(["--resume", run, "--no-progress"])
+    assert code == 0, err
+    assert "stage 2/2" in out and "stage 1/2" not in out
+    assert_same_params(final_params(run), final_params(reference[0]))
+
+
+# ------------------------------------------------------------------ candidate selection
+
+# Three candidates through stage 1 of the smoke curriculum, the chosen one through stage 2.
+SELECTION = SelectionConfig(candidates=3, stages=1)
+
+
+def selection_config(seed=0):
+    return smoke_config(seed=seed, selection=SELECTION)
+
+
+@pytest.fixture(scope="module")
+def selected(runs):
+    """A selection run whose choice is forced to candidate 1 (the smoke preset's 2-episode
+    validation often ties, and the first of equals would be candidate 0), and the plain
+    runs of the candidates' seeds 0 and 1."""
+    patch = pytest.MonkeyPatch()
+    patch.setattr(train_module, "_chosen_candidate", lambda scores: 1)
+    try:
+        run = runs / "selected"
+        messages = []
+        result = train(selection_config(), run, progress=False, log=messages.append)
+        seed1 = runs / "seed1"
+        train(smoke_config(seed=1), seed1, progress=False, log=lambda _: None)
+    finally:
+        patch.undo()
+    return run, result, messages, seed1
+
+
+def test_selection_legs_and_choice_rule():
+    config = selection_config()
+    assert config.legs == (Leg(0, 0), Leg(1, 0), Leg(2, 0), Leg(None, 1))
+    assert config.total_iterations == 4 * 2
+    assert smoke_config().legs == (Leg(0, 0), Leg(0, 1))
+    assert train_module._chosen_candidate([0.2, 0.7, 0.5]) == 1
+    assert train_module._chosen_candidate([0.5, 0.3, 0.5]) == 0  # the first of equals
+
+
+def test_candidates_are_their_seeds_runs_and_the_chosen_one_continues(
+    reference, selected, monkeypatch
+):
+    """Candidate c trains exactly as the plain run of seed c does up to the selection; the
+    chosen candidate (1) then continues exactly as seed 1's own run, so the selection run
+    ends with that run's parameters."""
+    run, result, messages, seed1 = selected
+    assert result.completed and result.iterations == 8
+    iterations, validations = read_metrics(run)
+    assert [r["iteration"] for r in iterations] == list(range(1, 9))
+    assert [r["candidate"] for r in iterations] == [0, 0, 1, 1, 2, 2, 1, 1]
+    assert [r["stage"] for r in iterations] == [0, 0, 0, 0, 0, 0, 1, 1]
+    # The run's env-step count is over every candidate.
+    assert [r["env_steps"] for r in iterations] == [64 * i for i in range(1, 9)]
+    plain = lambda rs: [
+        {k: v for k, v in r.items() if k not in TIMING | {"iteration", "env_steps", "candidate"}}
+        for r in rs
+    ]
+    ref_iterations, _ = read_metrics(reference[0])
+    seed1_iterations, _ = read_metrics(seed1)
+    assert plain(iterations[0:2]) == plain(ref_iterations[0:2])
+    assert plain(iterations[2:4]) == plain(seed1_iterations[0:2])
+    assert plain(iterations[6:8]) == plain(seed1_iterations[2:4])
+    assert plain(iterations[4:6]) != plain(iterations[0:2])  # seed 2 is another draw
+    assert_same_params(final_params(run), final_params(seed1))
+    # Every candidate's learner is kept; the record names the scores and the choice.
+    assert sorted(p.name for p in (run / "candidates").iterdir()) == ["0", "1", "2"]
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    (selection,) = [json.loads(line)["selection"] for line in lines if "selection" in line]
+    at_selection = {v["candidate"]: v["score"] for v in validations if v["iteration"] in (2, 4, 6)}
+    assert selection == {
+        "scores": [at_selection[0], at_selection[1], at_selection[2]],
+        "seeds": [0, 1, 2],
+        "chosen": 1,
+    }
+    assert [v["candidate"] for v in validations] == [0, 1, 2, 1]
+    assert any("candidate 2/3 (seed 1)" in m for m in messages)
+    assert read_policy(run / "final")[2] == {"iteration": 8, "candidate": 1}
+    best = read_policy(run / "best")[2]
+    assert best["seed"] == best["candidate"] and best["score"] == max(
+        v["score"] for v in validations
+    )
+
+
+def test_selection_uses_the_highest_validation_score(runs):
+    """Unforced, the run chooses the candidate with the highest recorded score."""
+    run = runs / "selected-unforced"
+    messages = []
+    train(selection_config(), run, progress=False, log=messages.append)
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    (selection,) = [json.loads(line)["selection"] for line in lines if "selection" in line]
+    scores = selection["scores"]
+    assert selection["chosen"] == scores.index(max(scores))
+    iterations, _ = read_metrics(run)
+    assert {r["candidate"] for r in iterations[6:]} == {selection["chosen"]}
+
+
+@pytest.mark.parametrize("stop", [3, 6])
+def test_resume_within_selection_is_bit_exact(selected, runs, monkeypatch, stop):
+    """Stopped inside candidate 2's stage (3) or exactly at the selection (6, so the
+    resumed run restores the chosen learner from candidates/), resumed, and equal to the
+    uninterrupted selection run."""
+    monkeypatch.setattr(train_module, "_chosen_candidate", lambda scores: 1)
+    run = runs / f"selected-stop{stop}"
+    train(selection_config(), run, progress=False, max_iterations=stop, log=lambda _: None)
+    step, record = read_checkpoint_record(run / "checkpoints")
+    assert step == stop and len(record["candidate_scores"]) == stop // 2
+    messages = []
+    result = train(selection_config(), run, resume=True, progress=False, log=messages.append)
+    assert result.completed and result.iterations == 8
+    assert all("candidate 1/3" not in m for m in messages)  # finished legs are not rerun
+    assert_same_params(final_params(run), final_params(selected[0]))
+    assert_same_history(run, selected[0])
+
+
+@pytest.mark.parametrize(
+    ("changes", "pattern"),
+    [
+        (dict(selection=SelectionConfig(2, 2)), r"selection.stages must be in \[1, 1\]"),
+        (dict(selection=SelectionConfig(2, 1), seed=2**32 - 1), "seed \\+ selection.candidates"),
+    ],
+)  # fmt: skip
+def test_bad_selection_configs(changes, pattern):
+    with pytest.raises(ConfigError, match=pattern):
+        smoke_config(**changes)
 
 
 # ------------------------------------------------------------------ refusals
@@ -235,6 +406,32 @@ def _single_error_line(err):
     assert len(lines) == 1, err
     assert "Traceback" not in err
     return lines[0]
+
+
+def test_refuses_a_run_another_process_is_training(reference, tmp_path):
+    """A live process's lock refuses a second trainer (exit 2, nothing touched); the lock
+    of a process that is gone (a killed run) is taken over, and released at the end."""
+    import subprocess
+
+    run = tmp_path / "run"
+    shutil.copytree(reference[0], run)
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (run / ".lock").write_text(str(other.pid))
+        before = snapshot(run)
+        code, _, err = run_main(["--resume", run, "--no-progress"])
+        assert code == 2
+        line = _single_error_line(err)
+        assert f"being trained by process {other.pid}" in line and ".lock" in line
+        assert snapshot(run) == before
+    finally:
+        other.kill()
+        other.wait()
+    # The same lock, its process now gone: the resume goes ahead.
+    code, _, err = run_main(["--resume", run, "--no-progress"])
+    assert code == 0, err
+    assert not (run / ".lock").exists()
+    assert not (reference[0] / ".lock").exists()  # a finished run leaves no lock
 
 
 def test_resume_missing_run(tmp_path):
