@@ -261,8 +261,10 @@ def default_config(**overrides: Any) -> TrainConfig:
     restarting the whole episode; random scenario rotation; a long third stage with 10-20
     robots at half the learning rate, trained with the evaluation's safety margin, paid
     for by skipping minibatches of idle robot slots; validation (100 episodes) and the
-    kept policies use a moving average of the parameters. On the 2-core reference machine
-    the 60-minute cap ends the run at about iteration 4,000-4,300 of 4,900.
+    kept policies use a moving average of the parameters; three candidate learners run
+    stages 1-2 and the best by validation trains stage 3. On the 2-core reference machine
+    the 60-minute cap ends the run at about iteration 4,700 of 6,700 (2,000 of them in
+    stage 3).
     """
     train_env = EnvParams.train(
         reset_on_collision=False,
