@@ -548,12 +548,20 @@ def _drop_records_after(path: Path, iteration: int) -> None:
     if not path.is_file():
         return
     lines = path.read_text().splitlines(keepends=True)
-    kept = [line for line in lines if json.loads(line).get("iteration", 0) <= iteration]
+    kept = [line for line in lines if _logged_iteration(line) <= iteration]
     if len(kept) == len(lines):
         return
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text("".join(kept))
     tmp.replace(path)
+
+
+def _logged_iteration(line: str) -> float:
+    """A log line's iteration; a line cut short by a kill mid-write counts as after any."""
+    try:
+        return json.loads(line).get("iteration", 0)
+    except json.JSONDecodeError:
+        return math.inf
 
 
 def _chosen_candidate(scores: list[float]) -> int:

@@ -199,8 +199,9 @@ def test_resume_mid_stage_is_bit_exact(reference, runs):
 
 
 def test_resume_after_a_kill_between_checkpoints(reference, runs):
-    """A run killed after logging iterations its last checkpoint does not hold: the
-    resumed run drops those records and logs them again, once."""
+    """A run killed after logging iterations its last checkpoint does not hold (the last
+    line cut short mid-write): the resumed run drops those records and logs them again,
+    once."""
     run = runs / "killed"
     code, _, err = run_main([*SMOKE, "--out", run, "--max-iterations", 1])
     assert code == 0, err
@@ -208,7 +209,7 @@ def test_resume_after_a_kill_between_checkpoints(reference, runs):
     lines = log.read_text().splitlines()
     # What iteration 2 would have written before the kill (not checkpointed).
     ghost = {**json.loads(lines[0]), "iteration": 2, "mean_reward": 123.0}
-    log.write_text("\n".join([*lines, json.dumps(ghost)]) + "\n")
+    log.write_text("\n".join([*lines, json.dumps(ghost), json.dumps(ghost)[:25]]))
     code, _, err = run_main(["--resume", run, "--no-progress"])
     assert code == 0, err
     assert_same_history(run, reference[0])
