@@ -270,7 +270,8 @@ def train(
     train_state, env_steps = None, jnp.zeros((), jnp.int32)
     if record is not None and start_in_leg == 0:
         # The checkpoint closed a leg: carry its learner (and the run's step count) on.
-        template = _leg_template(config, legs[start_leg - 1], _fresh_train_state(config, 0))
+        learner_state = _fresh_train_state(config, _learner_key(config, 0))
+        template = _leg_template(config, legs[start_leg - 1], learner_state)
         restored, _ = restore_training_checkpoint(checkpoints, template)
         train_state, env_steps, record = restored.train_state, restored.env_steps, None
     iteration_count = done_iterations
@@ -283,7 +284,7 @@ def train(
         for leg_index in range(start_leg, len(legs)):
             leg = legs[leg_index]
             learner = chosen if leg.candidate is None else leg.candidate
-            learner_key = jax.random.key(config.seed + learner)
+            learner_key = _learner_key(config, learner)
             stage = config.stages[leg.stage]
             stage_ppo = stage.ppo(config.ppo)
             stage_env = stage.env_params(config.env)
@@ -293,7 +294,7 @@ def train(
                 stage_programs[leg.stage] = env, program
             env, iteration_fn = stage_programs[leg.stage]
             if leg.stage == 0 or train_state is None:
-                train_state = _fresh_train_state(config, learner)
+                train_state = _fresh_train_state(config, learner_key)
             if (
                 record is None
                 and leg.candidate is None
@@ -537,7 +538,7 @@ def _process_alive(pid: int) -> bool:
     except ProcessLookupError:
         return False
     except PermissionError:  # alive, owned by another user
-        return True
+        pass
     return True
 
 
@@ -569,10 +570,14 @@ def _chosen_candidate(scores: list[float]) -> int:
     return int(np.argmax(scores))
 
 
-def _fresh_train_state(config: TrainConfig, candidate: int):
-    """Candidate ``candidate``'s initial learner: drawn from seed ``seed + candidate``
-    exactly as a run of that seed draws its own."""
-    key = jax.random.fold_in(jax.random.key(config.seed + candidate), 10**6)
+def _learner_key(config: TrainConfig, candidate: int) -> Array:
+    """Candidate ``candidate``'s root key: that of a run of seed ``seed + candidate``."""
+    return jax.random.key(config.seed + candidate)
+
+
+def _fresh_train_state(config: TrainConfig, learner_key: Array):
+    """A learner's initial state, drawn from its root key as a single run draws its own."""
+    key = jax.random.fold_in(learner_key, 10**6)
     return init_train_state(config.ppo, init_params(config.network, key, config.kappa))
 
 

@@ -61,6 +61,13 @@ def read_metrics(run):
     return iterations, validations
 
 
+def selection_record(run):
+    """The one ``selection`` record of a run's log."""
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    (selection,) = [r["selection"] for r in records if "selection" in r]
+    return selection
+
+
 def final_params(run, which="final"):
     return read_policy(run / which)[0]
 
@@ -246,9 +253,8 @@ def test_resume_of_a_record_that_counts_stages(reference, runs, stopped_at_bound
     shutil.copytree(stopped_at_boundary[1], run)
     step, record = read_checkpoint_record(run / "checkpoints")
     config = smoke_config()
-    template = train_module._leg_template(
-        config, config.legs[0], train_module._fresh_train_state(config, 0)
-    )
+    learner = train_module._fresh_train_state(config, train_module._learner_key(config, 0))
+    template = train_module._leg_template(config, config.legs[0], learner)
     runner, _ = restore_training_checkpoint(run / "checkpoints", template)
     old = {k: v for k, v in record.items() if k not in ("leg", "leg_iteration", "candidate_scores")}
     old.update(stage=record["leg"], stage_iteration=record["leg_iteration"])
@@ -324,8 +330,7 @@ def test_candidates_are_their_seeds_runs_and_the_chosen_one_continues(
     assert_same_params(final_params(run), final_params(seed1))
     # Every candidate's learner is kept; the record names the scores and the choice.
     assert sorted(p.name for p in (run / "candidates").iterdir()) == ["0", "1", "2"]
-    lines = (run / "metrics.jsonl").read_text().splitlines()
-    (selection,) = [json.loads(line)["selection"] for line in lines if "selection" in line]
+    selection = selection_record(run)
     at_selection = {v["candidate"]: v["score"] for v in validations if v["iteration"] in (2, 4, 6)}
     assert selection == {
         "scores": [at_selection[0], at_selection[1], at_selection[2]],
@@ -346,8 +351,7 @@ def test_selection_uses_the_highest_validation_score(runs):
     run = runs / "selected-unforced"
     messages = []
     train(selection_config(), run, progress=False, log=messages.append)
-    lines = (run / "metrics.jsonl").read_text().splitlines()
-    (selection,) = [json.loads(line)["selection"] for line in lines if "selection" in line]
+    selection = selection_record(run)
     scores = selection["scores"]
     assert selection["chosen"] == scores.index(max(scores))
     iterations, _ = read_metrics(run)
