@@ -144,25 +144,40 @@ class SelectionConfig:
       candidates: learners trained through the first ``stages`` stages (1: no selection,
         the plain curriculum).
       stages: how many leading curriculum stages the candidates run before the
-        validation at the end of the last of them picks one (the highest mean success,
-        the first on a tie). Needs at least one stage after it.
+        validation at their end picks one (the highest mean success, the first on a
+        tie). Needs at least one stage after it.
+      extra_iterations: the candidates also train this many leading iterations of the
+        stage after those, and are validated and chosen there; the chosen one then goes
+        on with that stage from its own environments, as its seed's run would. Ranks
+        the candidates on the next stage's task (0: choose at the stage boundary).
     """
 
     candidates: int = 1
     stages: int = 1
+    extra_iterations: int = 0
 
     def __post_init__(self) -> None:
         check_range("SelectionConfig", "candidates", self.candidates, 1, 64, integer=True)
         check_range("SelectionConfig", "stages", self.stages, 1, 10**3, integer=True)
+        check_range(
+            "SelectionConfig", "extra_iterations", self.extra_iterations, 0, 10**7, integer=True
+        )
 
 
 @dataclasses.dataclass(frozen=True)
 class Leg:
-    """One stretch of a run: curriculum stage ``stage`` trained by candidate
-    ``candidate`` (None: by the candidate the selection chose)."""
+    """One stretch of a run: iterations ``[start, stop)`` of curriculum stage ``stage``
+    trained by candidate ``candidate`` (None: by the candidate the selection chose;
+    ``stop`` None: to the end of the stage)."""
 
     candidate: int | None
     stage: int
+    start: int = 0
+    stop: int | None = None
+
+    def end(self, stages: tuple[StageConfig, ...]) -> int:
+        """The stage iteration this leg stops before."""
+        return stages[self.stage].iterations if self.stop is None else self.stop
 
 
 @dataclasses.dataclass(frozen=True)
@@ -222,10 +237,18 @@ class TrainConfig:
                     f"(at least one of the {len(self.stages)} stages must follow the "
                     f"selection), got {self.selection.stages}"
                 )
-            if self.stages[self.selection.stages - 1].iterations == 0:
+            extra = self.selection.extra_iterations
+            if extra == 0 and self.stages[self.selection.stages - 1].iterations == 0:
                 raise ConfigError(
                     f"TrainConfig.stages[{self.selection.stages - 1}].iterations must be >= 1: "
                     "the selection validates the candidates at the end of that stage"
+                )
+            following = self.stages[self.selection.stages].iterations
+            if extra >= following and extra > 0:
+                raise ConfigError(
+                    f"TrainConfig.selection.extra_iterations must be in [0, {following - 1}] "
+                    f"(fewer than the {following} iterations of stage {self.selection.stages + 1}"
+                    f", which the chosen candidate finishes), got {extra}"
                 )
             last_seed = self.seed + self.selection.candidates - 1
             if last_seed > 2**32 - 1:
@@ -240,15 +263,22 @@ class TrainConfig:
         chosen one through the rest (without selection: the stages, by candidate 0)."""
         if self.selection.candidates == 1:
             return tuple(Leg(0, s) for s in range(len(self.stages)))
-        chosen = self.selection.stages
+        chosen, extra = self.selection.stages, self.selection.extra_iterations
+        candidate_legs = [Leg(None, s) for s in range(chosen)]
+        if extra:
+            candidate_legs.append(Leg(None, chosen, 0, extra))
+        after = [Leg(None, chosen, extra)] if extra else [Leg(None, chosen)]
+        after += [Leg(None, s) for s in range(chosen + 1, len(self.stages))]
         return tuple(
-            Leg(c, s) for c in range(self.selection.candidates) for s in range(chosen)
-        ) + tuple(Leg(None, s) for s in range(chosen, len(self.stages)))
+            dataclasses.replace(leg, candidate=c)
+            for c in range(self.selection.candidates)
+            for leg in candidate_legs
+        ) + tuple(after)
 
     @property
     def total_iterations(self) -> int:
         """PPO iterations of the whole run, every candidate counted."""
-        return sum(self.stages[leg.stage].iterations for leg in self.legs)
+        return sum(leg.end(self.stages) - leg.start for leg in self.legs)
 
 
 def default_config(**overrides: Any) -> TrainConfig:
@@ -259,12 +289,12 @@ def default_config(**overrides: Any) -> TrainConfig:
     64 steps) at a higher, annealed learning rate; a smaller network (GRU 64, MLPs
     128x128); collided robots are removed from the episode with a -10 reward instead of
     restarting the whole episode; random scenario rotation; a long third stage with 10-20
-    robots at half the learning rate, trained with the evaluation's safety margin, paid
-    for by skipping minibatches of idle robot slots; validation (100 episodes) and the
-    kept policies use a moving average of the parameters; three candidate learners run
-    stages 1-2 and the best by validation trains stage 3. On the 2-core reference machine
-    the 60-minute cap ends the run at about iteration 4,700 of 6,700 (2,000 of them in
-    stage 3).
+    robots in 16 environments at half the learning rate, trained with the evaluation's
+    safety margin, paid for by skipping minibatches of idle robot slots; validation (100
+    episodes) and the kept policies use a moving average of the parameters; three
+    candidate learners run stages 1-2 and the best by validation trains stage 3. On the
+    2-core reference machine the 60-minute cap ends the run at about iteration 4,000 of
+    6,700 (1,300 of them in stage 3).
     """
     train_env = EnvParams.train(
         reset_on_collision=False,
@@ -285,7 +315,17 @@ def default_config(**overrides: Any) -> TrainConfig:
     stages = (
         StageConfig(num_robots=4, iterations=300),
         StageConfig(num_robots=10, iterations=600),
-        StageConfig(num_robots=20, min_robots=10, iterations=4000, lr_scale=0.5, env=stage3_env),
+        StageConfig(
+            num_robots=20,
+            min_robots=10,
+            iterations=4000,
+            lr_scale=0.5,
+            env=stage3_env,
+            # Twice the batch once the crowd is large: from the same stage-2 learners the
+            # 20-robot validation rose faster and steadier (seed 4: 0.62 -> 0.85 at stage-3
+            # iteration 300; seed 1: 0.79 -> 0.91 at 100), at 1.7x the time per iteration.
+            num_envs=16,
+        ),
     )
     ppo = PPOConfig(
         num_envs=8,
@@ -317,6 +357,8 @@ def default_config(**overrides: Any) -> TrainConfig:
         # continued: single runs of this recipe differ widely (circle 20 robots 0.69 to
         # 0.91 for seeds 2, 0, 1), and their order at the end of stage 2 was their final
         # order (BENCHMARKS.md section 3). Stages 1-2 take about 7.5 of the 60 minutes.
+        # Choosing 100-300 iterations into stage 3 instead (extra_iterations) picked the
+        # same learners for seeds 0-2 and 3-5, at 3.5 minutes per 100.
         selection=SelectionConfig(candidates=3, stages=2),
         max_minutes=60.0,
     )

@@ -11,8 +11,9 @@ A run directory holds::
     config.json          the full TrainConfig
     metrics.jsonl        one JSON object per iteration, plus validation records
     checkpoints/<it>/    orbax: the whole training state (resume is bit-exact)
-    candidates/<c>/      with candidate selection: each candidate's learner at the end of
-                         the selection stages, the chosen one continued from here
+    candidates/<c>/      with candidate selection: each candidate's learner (and, chosen
+                         inside a stage, its environments) at the selection, the chosen
+                         one continued from here
     best/policy.npz      the policy with the best validation score so far
     final/policy.npz     the policy at the end of the run
 """
@@ -295,11 +296,12 @@ def train(
             env, iteration_fn = stage_programs[leg.stage]
             if leg.stage == 0 or train_state is None:
                 train_state = _fresh_train_state(config, learner_key)
-            if (
+            takes_over = (
                 record is None
                 and leg.candidate is None
                 and legs[leg_index - 1].candidate is not None
-            ):
+            )
+            if takes_over and not leg.start:
                 train_state, _ = restore_training_checkpoint(
                     run_dir / "candidates", train_state, step=chosen
                 )
@@ -311,7 +313,16 @@ def train(
                 jax.random.fold_in(learner_key, leg.stage),
                 env_steps,
             )
-            first = start_in_leg if leg_index == start_leg else 0
+            if takes_over and leg.start:
+                # The candidates stopped inside this stage: the chosen one goes on with its
+                # own environments and key, as its seed's run would; the step count stays
+                # the run's.
+                restored, _ = restore_training_checkpoint(
+                    run_dir / "candidates", runner, step=chosen
+                )
+                runner = restored.replace(env_steps=runner.env_steps)
+            first = leg.start + (start_in_leg if leg_index == start_leg else 0)
+            end = leg.end(config.stages)
             if record is not None:
                 runner, _ = restore_training_checkpoint(checkpoints, runner)
                 record = None
@@ -321,11 +332,16 @@ def train(
                 if selecting
                 else ""
             )
+            span = (
+                f"{stage.iterations} iterations"
+                if (leg.start, end) == (0, stage.iterations)
+                else f"iterations {leg.start + 1}-{end} of {stage.iterations}"
+            )
             log(
                 f"stage {leg.stage + 1}/{len(config.stages)}: circle x{stage.num_robots} "
-                f"(random fraction {stage.random_fraction}), {stage.iterations} iterations{who}"
+                f"(random fraction {stage.random_fraction}), {span}{who}"
             )
-            for in_leg in range(first, stage.iterations):
+            for in_leg in range(first, end):
                 t0 = time.perf_counter()
                 runner, metrics = iteration_fn(runner)
                 metrics = jax.device_get(metrics)
@@ -359,7 +375,7 @@ def train(
                         sps=f"{entry['robot_steps_per_s']:.0f}",
                         best=_fmt(best_score if best_score > -math.inf else None),
                     )
-                last_in_leg = in_leg + 1 == stage.iterations
+                last_in_leg = in_leg + 1 == end
                 every = config.validation.every
                 if last_in_leg or (every and iteration_count % every == 0):
                     # The moving average is the run's policy (the learner's own parameters
@@ -400,16 +416,17 @@ def train(
                     )
                 if (
                     last_in_leg
-                    and leg.candidate is not None
-                    and leg.stage + 1 == config.selection.stages
                     and selecting
+                    and leg.candidate is not None
+                    and legs[leg_index + 1].candidate != leg.candidate
                 ):
                     # Kept before the checkpoint that records the score, so a resumed run
-                    # always finds the learners it may choose.
+                    # always finds the learners it may choose. Chosen inside a stage, the
+                    # learner goes on with its environments: keep the whole runner.
                     save_training_checkpoint(
                         run_dir / "candidates",
                         learner,
-                        runner.train_state,
+                        runner if config.selection.extra_iterations else runner.train_state,
                         {"seed": config.seed + learner, "score": score},
                         keep=None,
                     )
@@ -448,7 +465,7 @@ def train(
                         {
                             "config": to_dict(config),
                             "leg": leg_index + 1 if last_in_leg else leg_index,
-                            "leg_iteration": 0 if last_in_leg else in_leg + 1,
+                            "leg_iteration": 0 if last_in_leg else in_leg + 1 - leg.start,
                             "candidate_scores": scores,
                             "iteration": iteration_count,
                             "wall_s": time.perf_counter() - wall_start,

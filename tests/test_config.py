@@ -132,6 +132,9 @@ def test_total_iterations():
     assert config.total_iterations == 8
     selecting = dataclasses.replace(config, selection=SelectionConfig(candidates=4, stages=1))
     assert selecting.total_iterations == 4 * 3 + 0 + 5
+    # 2 extra iterations of stage 2 (which has none) are refused; of stage 3 with 2 stages:
+    into_third = dataclasses.replace(config, selection=SelectionConfig(4, 2, extra_iterations=2))
+    assert into_third.total_iterations == 4 * (3 + 0 + 2) + (5 - 2)
 
 
 def test_legs_walk_candidates_then_the_chosen_one():
@@ -139,6 +142,15 @@ def test_legs_walk_candidates_then_the_chosen_one():
     assert TrainConfig(stages=stages).legs == (Leg(0, 0), Leg(0, 1), Leg(0, 2))
     config = TrainConfig(stages=stages, selection=SelectionConfig(candidates=2, stages=2))
     assert config.legs == (Leg(0, 0), Leg(0, 1), Leg(1, 0), Leg(1, 1), Leg(None, 2))
+    assert from_dict(TrainConfig, to_dict(config)) == config
+    # Chosen 2 iterations into stage 3: the candidates stop there, the chosen one goes on.
+    config = TrainConfig(stages=stages, selection=SelectionConfig(2, 2, extra_iterations=2))
+    assert config.legs == (
+        *(Leg(0, 0), Leg(0, 1), Leg(0, 2, 0, 2)),
+        *(Leg(1, 0), Leg(1, 1), Leg(1, 2, 0, 2)),
+        Leg(None, 2, 2),
+    )
+    assert [leg.end(stages) for leg in config.legs] == [3, 4, 2, 3, 4, 2, 5]
     assert from_dict(TrainConfig, to_dict(config)) == config
     # A stored config from before selection existed reads as no selection.
     stored = to_dict(TrainConfig(stages=stages))
@@ -153,6 +165,7 @@ def test_legs_walk_candidates_then_the_chosen_one():
         (dict(candidates=65), "candidates"),
         (dict(candidates=1.5), "candidates"),
         (dict(stages=0), "SelectionConfig.stages"),
+        (dict(extra_iterations=-1), r"SelectionConfig.extra_iterations.*\[0, "),
     ],
 )
 def test_selection_config_validation(kwargs, pattern):
@@ -169,6 +182,13 @@ def test_selection_needs_a_stage_after_it():
             stages=(StageConfig(2, 0), StageConfig(3, 1)),
             selection=SelectionConfig(candidates=2, stages=1),
         )
+    with pytest.raises(ConfigError, match=r"extra_iterations must be in \[0, 0\].*got 1"):
+        TrainConfig(stages=stages, selection=SelectionConfig(2, 1, extra_iterations=1))
+    # Chosen inside the following stage, the selection stages may be empty.
+    TrainConfig(
+        stages=(StageConfig(2, 0), StageConfig(3, 2)),
+        selection=SelectionConfig(candidates=2, stages=1, extra_iterations=1),
+    )
     # Without candidates the field is unused and not checked against the stages.
     TrainConfig(stages=stages, selection=SelectionConfig(candidates=1, stages=5))
 

@@ -281,14 +281,20 @@ def selected(runs):
     """A selection run whose choice is forced to candidate 1 (the smoke preset's 2-episode
     validation often ties, and the first of equals would be candidate 0), and the plain
     runs of the candidates' seeds 0 and 1."""
+    return forced_selection_runs(runs, "selected", selection_config(), smoke_config(seed=1))
+
+
+def forced_selection_runs(runs, name, config, seed1_config):
+    """``config`` run with its choice forced to candidate 1, and ``seed1_config``'s plain
+    run: ``(run, result, messages, seed1 run)``."""
     patch = pytest.MonkeyPatch()
     patch.setattr(train_module, "_chosen_candidate", lambda scores: 1)
     try:
-        run = runs / "selected"
+        run = runs / name
         messages = []
-        result = train(selection_config(), run, progress=False, log=messages.append)
-        seed1 = runs / "seed1"
-        train(smoke_config(seed=1), seed1, progress=False, log=lambda _: None)
+        result = train(config, run, progress=False, log=messages.append)
+        seed1 = runs / f"{name}-seed1"
+        train(seed1_config, seed1, progress=False, log=lambda _: None)
     finally:
         patch.undo()
     return run, result, messages, seed1
@@ -376,11 +382,67 @@ def test_resume_within_selection_is_bit_exact(selected, runs, monkeypatch, stop)
     assert_same_history(run, selected[0])
 
 
+# Chosen 2 iterations into stage 2 (of 3 here): candidate c runs iterations 4c+1..4c+4,
+# the chosen one iteration 13, stage 2's last.
+def inside_stage_config(seed=0, extra=2):
+    base = smoke_config()
+    stages = (base.stages[0], dataclasses.replace(base.stages[1], iterations=3))
+    selection = SelectionConfig(candidates=3, stages=1, extra_iterations=extra) if extra else None
+    return smoke_config(seed=seed, stages=stages, **({"selection": selection} if extra else {}))
+
+
+@pytest.fixture(scope="module")
+def selected_inside(runs):
+    """A selection inside stage 2 forced to candidate 1, and seed 1's plain run."""
+    return forced_selection_runs(
+        runs, "selected-inside", inside_stage_config(), inside_stage_config(seed=1, extra=0)
+    )
+
+
+def test_chosen_inside_a_stage_continues_its_own_environments(selected_inside):
+    """The chosen candidate goes on from its own environments and key, so its iterations
+    are exactly those of its seed's plain run, also across the selection."""
+    run, result, messages, seed1 = selected_inside
+    assert result.completed and result.iterations == 13
+    iterations, validations = read_metrics(run)
+    assert [r["candidate"] for r in iterations] == [0] * 4 + [1] * 4 + [2] * 4 + [1]
+    assert [r["stage"] for r in iterations] == [0, 0, 1, 1] * 3 + [1]
+    assert [r["env_steps"] for r in iterations] == [64 * i for i in range(1, 14)]
+    plain = lambda rs: [
+        {k: v for k, v in r.items() if k not in TIMING | {"iteration", "env_steps", "candidate"}}
+        for r in rs
+    ]
+    seed1_iterations, _ = read_metrics(seed1)
+    assert plain(iterations[4:8] + iterations[12:]) == plain(seed1_iterations)
+    assert_same_params(final_params(run), final_params(seed1))
+    # The candidates are validated where they stop (iterations 4, 8, 12) and chosen there.
+    at_selection = {v["candidate"]: v["score"] for v in validations if v["iteration"] in (4, 8, 12)}
+    assert selection_record(run)["scores"] == [at_selection[c] for c in range(3)]
+    assert any("iterations 1-2 of 3, candidate 3/3" in m for m in messages)
+    assert any("iterations 3-3 of 3, candidate 2/3" in m for m in messages)
+
+
+@pytest.mark.parametrize("stop", [11, 12])
+def test_resume_inside_the_selection_stage_is_bit_exact(selected_inside, runs, monkeypatch, stop):
+    """Stopped inside candidate 3's part of stage 2 (11) or exactly at the selection (12,
+    so the resumed run restores the chosen runner from candidates/), resumed, and equal to
+    the uninterrupted run."""
+    monkeypatch.setattr(train_module, "_chosen_candidate", lambda scores: 1)
+    run = runs / f"selected-inside-stop{stop}"
+    config = inside_stage_config()
+    train(config, run, progress=False, max_iterations=stop, log=lambda _: None)
+    result = train(config, run, resume=True, progress=False, log=lambda _: None)
+    assert result.completed and result.iterations == 13
+    assert_same_params(final_params(run), final_params(selected_inside[0]))
+    assert_same_history(run, selected_inside[0])
+
+
 @pytest.mark.parametrize(
     ("changes", "pattern"),
     [
         (dict(selection=SelectionConfig(2, 2)), r"selection.stages must be in \[1, 1\]"),
         (dict(selection=SelectionConfig(2, 1), seed=2**32 - 1), "seed \\+ selection.candidates"),
+        (dict(selection=SelectionConfig(2, 1, 2)), r"extra_iterations must be in \[0, 1\]"),
     ],
 )  # fmt: skip
 def test_bad_selection_configs(changes, pattern):
