@@ -322,8 +322,9 @@ def default_config(**overrides: Any) -> TrainConfig:
             lr_scale=0.5,
             env=stage3_env,
             # Twice the batch once the crowd is large: from the same stage-2 learners the
-            # 20-robot validation rose faster and steadier (seed 4: 0.62 -> 0.85 at stage-3
-            # iteration 300; seed 1: 0.79 -> 0.91 at 100), at 1.7x the time per iteration.
+            # 20-robot validation rose sooner (seed 4: 0.62 -> 0.85 at stage-3 iteration
+            # 300; seed 1: 0.79 -> 0.91 at 100), at 1.7x the time per iteration. It did not
+            # lift seed 4 to the 20-robot target on the protocol (BENCHMARKS.md section 3).
             num_envs=16,
         ),
     )
@@ -358,7 +359,8 @@ def default_config(**overrides: Any) -> TrainConfig:
         # 0.91 for seeds 2, 0, 1), and their order at the end of stage 2 was their final
         # order (BENCHMARKS.md section 3). Stages 1-2 take about 7.5 of the 60 minutes.
         # Choosing 100-300 iterations into stage 3 instead (extra_iterations) picked the
-        # same learners for seeds 0-2 and 3-5, at 3.5 minutes per 100.
+        # same learners for seeds 0-2 and 3-5 (measured with 8 stage-3 environments), at
+        # two candidates' extra iterations: about 5 minutes per 100 with 16.
         selection=SelectionConfig(candidates=3, stages=2),
         max_minutes=60.0,
     )
