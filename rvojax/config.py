@@ -259,21 +259,22 @@ class TrainConfig:
 
     @property
     def legs(self) -> tuple[Leg, ...]:
-        """The run in order: every candidate through the selection stages, then the
-        chosen one through the rest (without selection: the stages, by candidate 0)."""
+        """The run in order: every candidate through the selection stages (and the first
+        ``selection.extra_iterations`` of the next), then the chosen one through the rest
+        (without selection: the stages, by candidate 0)."""
         if self.selection.candidates == 1:
             return tuple(Leg(0, s) for s in range(len(self.stages)))
         chosen, extra = self.selection.stages, self.selection.extra_iterations
         candidate_legs = [Leg(None, s) for s in range(chosen)]
         if extra:
             candidate_legs.append(Leg(None, chosen, 0, extra))
-        after = [Leg(None, chosen, extra)] if extra else [Leg(None, chosen)]
-        after += [Leg(None, s) for s in range(chosen + 1, len(self.stages))]
         return tuple(
             dataclasses.replace(leg, candidate=c)
             for c in range(self.selection.candidates)
             for leg in candidate_legs
-        ) + tuple(after)
+        ) + tuple(
+            Leg(None, s, extra if s == chosen else 0) for s in range(chosen, len(self.stages))
+        )
 
     @property
     def total_iterations(self) -> int:

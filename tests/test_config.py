@@ -132,7 +132,7 @@ def test_total_iterations():
     assert config.total_iterations == 8
     selecting = dataclasses.replace(config, selection=SelectionConfig(candidates=4, stages=1))
     assert selecting.total_iterations == 4 * 3 + 0 + 5
-    # 2 extra iterations of stage 2 (which has none) are refused; of stage 3 with 2 stages:
+    # Chosen 2 iterations into stage 3: each candidate runs 3 + 0 + 2, the chosen one 5 - 2.
     into_third = dataclasses.replace(config, selection=SelectionConfig(4, 2, extra_iterations=2))
     assert into_third.total_iterations == 4 * (3 + 0 + 2) + (5 - 2)
 

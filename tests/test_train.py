@@ -387,8 +387,8 @@ def test_resume_within_selection_is_bit_exact(selected, runs, monkeypatch, stop)
 def inside_stage_config(seed=0, extra=2):
     base = smoke_config()
     stages = (base.stages[0], dataclasses.replace(base.stages[1], iterations=3))
-    selection = SelectionConfig(candidates=3, stages=1, extra_iterations=extra) if extra else None
-    return smoke_config(seed=seed, stages=stages, **({"selection": selection} if extra else {}))
+    selection = SelectionConfig(3, 1, extra_iterations=extra) if extra else SelectionConfig()
+    return smoke_config(seed=seed, stages=stages, selection=selection)
 
 
 @pytest.fixture(scope="module")
