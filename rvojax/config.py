@@ -361,7 +361,8 @@ def default_config(**overrides: Any) -> TrainConfig:
         # order (BENCHMARKS.md section 3). Stages 1-2 take about 7.5 of the 60 minutes.
         # Choosing 100-300 iterations into stage 3 instead (extra_iterations) picked the
         # same learners for seeds 0-2 and 3-5 (measured with 8 stage-3 environments), at
-        # two candidates' extra iterations: about 5 minutes per 100 with 16.
+        # two candidates' extra iterations: about 5 minutes per 100 with 16. More candidates
+        # would not have changed the seed-3 selection: seeds 6 and 7 scored below seed 4.
         selection=SelectionConfig(candidates=3, stages=2),
         max_minutes=60.0,
     )
