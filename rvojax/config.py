@@ -358,11 +358,14 @@ def default_config(**overrides: Any) -> TrainConfig:
         # Three learners (seeds 0, 1, 2) through stages 1-2, the best by validation
         # continued: single runs of this recipe differ widely (circle 20 robots 0.69 to
         # 0.91 for seeds 2, 0, 1), and their order at the end of stage 2 was their final
-        # order (BENCHMARKS.md section 3). Stages 1-2 take about 7.5 of the 60 minutes.
+        # order (BENCHMARKS.md section 3). Stages 1-2 take about 7.5 of the 60 minutes per
+        # candidate (the selection came at 21.6 minutes, alone on the reference machine).
         # Choosing 100-300 iterations into stage 3 instead (extra_iterations) picked the
         # same learners for seeds 0-2 and 3-5 (measured with 8 stage-3 environments), at
         # two candidates' extra iterations: about 5 minutes per 100 with 16. More candidates
         # would not have changed the seed-3 selection: seeds 6 and 7 scored below seed 4.
+        # 16 environments in stages 1-2 too, with one or two candidates, did worse within
+        # the hour (seed 0 alone 0.84, seed 1 chosen of two 0.75, circle 20 robots).
         selection=SelectionConfig(candidates=3, stages=2),
         max_minutes=60.0,
     )
