@@ -1,6 +1,6 @@
-"""Train the RL-RVO policy: ``python train.py --help`` (thin front over rvojax.train)."""
+"""Train the RL-RVO policy: ``python train.py --help`` (thin front over rvojax.training)."""
 
-from rvojax.train import main
+from rvojax.training.cli import main
 
 if __name__ == "__main__":
     raise SystemExit(main())

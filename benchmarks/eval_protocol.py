@@ -5,7 +5,7 @@ episodes, step limit 300, figures included) in a fresh process with the persiste
 compilation cache off, so compilation is counted, and prints one JSON object per policy:
 wall seconds, the per-robot action cost and the mean success the run reported.
 
-The paper-sized network (676k parameters, SPEC section 5) is timed with freshly
+The paper-sized network (676k parameters, docs/method.md section 5) is timed with freshly
 initialised weights: an untrained policy rarely finishes an episode, so nearly every
 episode runs the full 300 steps, an upper bound on the time of a trained one.
 
@@ -30,9 +30,9 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def paper_size_policy(directory: Path) -> Path:
-    from rvojax.checkpoint import save_policy
     from rvojax.config import default_config
     from rvojax.networks import NetworkConfig, init_params
+    from rvojax.policy import save_policy
 
     config = default_config(name="paper-size-untrained", network=NetworkConfig.paper())
     params = init_params(config.network, jax.random.key(0), config.kappa)

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rvojax.env import NavigationEnv
-from rvojax.evaluate import build_scenario, episode_keys, resolve_policy
+from rvojax.evaluation import build_scenario, episode_keys, resolve_policy
 from rvojax.observation import danger_rank
 from rvojax.rollout import reset_episodes, run_from_states
 

@@ -32,10 +32,10 @@ import time
 
 import jax
 
-from rvojax.checkpoint import load_policy
 from rvojax.config import StageConfig, default_config, paper_config
 from rvojax.env import NavigationEnv
 from rvojax.networks import ActorCritic, NetworkConfig, init_params, param_count
+from rvojax.policy import load_policy
 from rvojax.ppo import init_runner, init_train_state, make_iteration, rollout
 
 

@@ -19,7 +19,7 @@ __version__ = "0.1.0"
 def __getattr__(name: str):
     # The learning stack (flax, optax) loads only when a policy is asked for.
     if name == "load_policy":
-        from rvojax.checkpoint import load_policy
+        from rvojax.policy import load_policy
 
         return load_policy
     raise AttributeError(f"module 'rvojax' has no attribute {name!r}")

@@ -5,7 +5,7 @@ every checkpoint) reproduces a run. Presets:
 
 - ``default``: rvojax's fast setting, tuned to reach the paper's success rates on a
   2-core CPU (see BENCHMARKS.md for the measured curve and the reasons for each change);
-- ``paper``: the authors' hyperparameters (SPEC section 6), for reference runs;
+- ``paper``: the authors' hyperparameters (docs/method.md section 6), for reference runs;
 - ``smoke``: a seconds-long run for tests and CI.
 """
 
@@ -18,8 +18,20 @@ from rvojax.env import EnvParams
 from rvojax.networks import NetworkConfig
 from rvojax.ppo import PPOConfig
 from rvojax.reward import RewardParams
-from rvojax.scenarios import CircleScenario, MixtureScenario, RandomScenario, Scenario
-from rvojax.validation import ConfigError, check_choice, check_range, is_concrete_number
+from rvojax.scenarios import (
+    MAX_EXTENT,
+    CircleScenario,
+    MixtureScenario,
+    RandomScenario,
+    Scenario,
+)
+from rvojax.validation import (
+    ConfigError,
+    check_choice,
+    check_path_component,
+    check_range,
+    is_concrete_number,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,12 +72,22 @@ class StageConfig:
     env: EnvParams | None = None
 
     def __post_init__(self) -> None:
-        check_range("StageConfig", "num_robots", self.num_robots, 1, 256, integer=True)
+        o = "StageConfig"
+        check_range(o, "num_robots", self.num_robots, 1, 256, integer=True)
+        if self.min_robots is not None:
+            check_range(o, "min_robots", self.min_robots, 1, self.num_robots, integer=True)
         if self.num_envs is not None:
-            check_range("StageConfig", "num_envs", self.num_envs, 1, 10**6, integer=True)
-        check_range("StageConfig", "lr_scale", self.lr_scale, 0.0, 100.0, low_open=True)
-        check_range("StageConfig", "iterations", self.iterations, 0, 10**7, integer=True)
-        check_range("StageConfig", "random_fraction", self.random_fraction, 0.0, 1.0)
+            check_range(o, "num_envs", self.num_envs, 1, 10**6, integer=True)
+        check_range(o, "lr_scale", self.lr_scale, 0.0, 100.0, low_open=True)
+        check_range(o, "iterations", self.iterations, 0, 10**7, integer=True)
+        check_range(o, "random_fraction", self.random_fraction, 0.0, 1.0)
+        # Checked here as well as by the scenarios, which see only some of them (no
+        # random scenario without random_fraction) and would name their own fields.
+        check_range(o, "circle_radius", self.circle_radius, 0.0, MAX_EXTENT, low_open=True)
+        check_range(o, "position_jitter", self.position_jitter, 0.0, MAX_EXTENT)
+        check_range(o, "random_size", self.random_size, 0.0, MAX_EXTENT, low_open=True)
+        if self.env is not None and not isinstance(self.env, EnvParams):
+            raise ConfigError(f"{o}.env must be EnvParams or None, got {type(self.env).__name__}")
         # Building the scenario validates its geometry at construction time.
         self.scenario()
 
@@ -185,7 +207,9 @@ class TrainConfig:
     """A whole training run.
 
     Attributes:
-      name: preset or run name (recorded in checkpoints and the policy).
+      name: preset or run name (recorded in checkpoints and the policy, and the run
+        directory under ``runs/``): letters, digits, ``-``, ``_`` and ``.``, not ``.``
+        or ``..``.
       seed: PRNG seed of the run (same seed, same run).
       env: simulator parameters used for training (:class:`~rvojax.env.EnvParams`).
       network: actor-critic architecture.
@@ -211,6 +235,8 @@ class TrainConfig:
     max_minutes: float | None = None
 
     def __post_init__(self) -> None:
+        # The name is the run directory under runs/: one safe path component.
+        check_path_component("TrainConfig", "name", self.name)
         object.__setattr__(self, "stages", tuple(self.stages))
         if not self.stages:
             raise ConfigError("TrainConfig.stages must not be empty")
@@ -221,7 +247,7 @@ class TrainConfig:
             "TrainConfig", "checkpoint_every", self.checkpoint_every, 1, 10**7, integer=True
         )
         if self.max_minutes is not None:
-            check_range("TrainConfig", "max_minutes", self.max_minutes, 0.0, low_open=True)
+            check_range("TrainConfig", "max_minutes", self.max_minutes, 0.0, 10.0**6, low_open=True)
         for index, stage in enumerate(self.stages):
             if stage.env is not None and stage.env.action_scale != self.env.action_scale:
                 raise ConfigError(
@@ -283,7 +309,8 @@ class TrainConfig:
 
 
 def default_config(**overrides: Any) -> TrainConfig:
-    """rvojax's fast preset (what ``python train.py`` runs).
+    """rvojax's fast preset (what ``python train.py`` runs). One long function on
+    purpose: every choice of the preset, with its reason, in one place.
 
     Differs from the authors' setting (:func:`paper_config`) where it measurably trains
     faster or better on a CPU (README "Deviations"): many small PPO iterations (8 envs x
@@ -322,10 +349,8 @@ def default_config(**overrides: Any) -> TrainConfig:
             iterations=4000,
             lr_scale=0.5,
             env=stage3_env,
-            # Twice the batch once the crowd is large: from the same stage-2 learners the
-            # 20-robot validation rose sooner (seed 4: 0.62 -> 0.85 at stage-3 iteration
-            # 300; seed 1: 0.79 -> 0.91 at 100), at 1.7x the time per iteration. It did not
-            # lift seed 4 to the 20-robot target on the protocol (BENCHMARKS.md section 3).
+            # Twice the batch once the crowd is large: the 20-robot validation rises in
+            # fewer iterations, at 1.7x the time per iteration (docs/experiments.md).
             num_envs=16,
         ),
     )
@@ -356,16 +381,9 @@ def default_config(**overrides: Any) -> TrainConfig:
         stages=stages,
         validation=ValidationConfig(every=100, episodes=100),
         # Three learners (seeds 0, 1, 2) through stages 1-2, the best by validation
-        # continued: single runs of this recipe differ widely (circle 20 robots 0.69 to
-        # 0.91 for seeds 2, 0, 1), and their order at the end of stage 2 was their final
-        # order (BENCHMARKS.md section 3). Stages 1-2 take about 7.5 of the 60 minutes per
-        # candidate (the selection came at 21.6 minutes, alone on the reference machine).
-        # Choosing 100-300 iterations into stage 3 instead (extra_iterations) picked the
-        # same learners for seeds 0-2 and 3-5 (measured with 8 stage-3 environments), at
-        # two candidates' extra iterations: about 5 minutes per 100 with 16. More candidates
-        # would not have changed the seed-3 selection: seeds 6 and 7 scored below seed 4.
-        # 16 environments in stages 1-2 too, with one or two candidates, did worse within
-        # the hour (seed 0 alone 0.84, seed 1 chosen of two 0.75, circle 20 robots).
+        # continued: single runs of this recipe differ widely, and a learner's rank at the
+        # end of stage 2 predicts its final rank; stages 1-2 cost about 7.5 minutes per
+        # candidate on 2 cores (docs/experiments.md has the runs behind this choice).
         selection=SelectionConfig(candidates=3, stages=2),
         max_minutes=60.0,
     )

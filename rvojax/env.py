@@ -12,12 +12,16 @@ One environment has ``N`` robot slots (an axis of every array, with an active ma
 ``jax.vmap`` over ``reset``/``step`` batches environments. Each robot is an agent:
 ``reward``, ``terminated`` and ``truncated`` have shape ``(N,)``.
 
-Episode rules (SPEC sections 1-4): a robot *terminates* the step it reaches its goal or
+Episode rules (docs/method.md sections 1-4): a robot *terminates* the step it reaches its goal or
 collides, then stops and stays as a static obstacle. The episode ends when no robot is
 moving, at the first collision when ``reset_on_collision``, or after ``max_steps``; the
 robots still moving then are *truncated* (their return should be bootstrapped). ``step``
 resets finished episodes automatically and puts the pre-reset observation in
 ``info["final_observation"]``; ``step_env`` never resets.
+
+A non-finite action of a moving robot is never rewarded: it is an error in checked mode
+(``NavigationEnv(..., check_actions=True)``) and otherwise a zero command with no reward
+bonus (see :meth:`NavigationEnv.step_env`).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 from flax import struct
+from jax.experimental import checkify
 
 from rvojax import geometry as geo
 from rvojax import kinematics as kin
@@ -36,6 +41,7 @@ from rvojax.observation import (
     PROPRIO_DIM,
     NeighbourTerms,
     Observation,
+    Scene,
     build_observation,
     desired_velocity,
     neighbour_terms,
@@ -51,7 +57,7 @@ ACTION_DIM = 2
 
 @struct.dataclass
 class EnvParams:
-    """Every constant of the simulator (SPEC sections 1-4). Units: m, s, m/s, rad.
+    """Every constant of the simulator (docs/method.md sections 1-4). Units: m, s, m/s, rad.
 
     The defaults are the authors' training setting; :meth:`train` and :meth:`evaluation`
     are the two presets. All fields are pytree leaves (vmappable), none changes a shape.
@@ -133,13 +139,13 @@ class EnvParams:
 
     @classmethod
     def train(cls, **overrides: Any) -> EnvParams:
-        """The authors' training setting (SPEC sections 1-2): margin 0.1 m counted as a
+        """The authors' training setting (docs/method.md sections 1-2): margin 0.1 m counted as a
         collision, goal tolerance 0.1 m, 150-step episodes, ``mu = 0.5``."""
         return cls(**overrides)
 
     @classmethod
     def evaluation(cls, **overrides: Any) -> EnvParams:
-        """The paper's test protocol (SPEC section 7, the authors' test scripts): true
+        """The paper's test protocol (docs/method.md section 7, the authors' test scripts): true
         body contact counts as collision, goal tolerance 0.2 m, 300-step episodes,
         safety margin 0.2 m. ``action_scale`` must match the policy's training value."""
         values = dict(collision_margin=0.0, goal_tolerance=0.2, max_steps=300, safety_margin=0.2)
@@ -200,6 +206,26 @@ class EnvState:
         """``(N,)`` active robots still navigating: the agents that act next step."""
         return self.active & ~self.arrived & ~self.collided
 
+    def scene(self, params: EnvParams, command: Array | None = None) -> Scene:
+        """The :class:`~rvojax.observation.Scene` the observation kernels read: this
+        state with the robots :meth:`present` under ``params``, judging ``command``
+        (``(N, 2)`` m/s; None: :attr:`command`, what the observation sees)."""
+        return Scene(
+            position=self.position,
+            heading=self.heading,
+            velocity=self.velocity,
+            command=self.command if command is None else command,
+            goal=self.goal,
+            radius=self.radius,
+            present=self.present(params),
+            stopped=self.stopped,
+            segment=self.segment,
+            segment_mask=self.segment_mask,
+            disc_position=self.disc_position,
+            disc_radius=self.disc_radius,
+            disc_mask=self.disc_mask,
+        )
+
 
 def collision_flags(state: EnvState, margin: float | Array, present: Array) -> Array:
     """``(N,)`` bool: each present robot's body inflated by ``margin`` touches another
@@ -220,21 +246,88 @@ def collision_flags(state: EnvState, margin: float | Array, present: Array) -> A
     return present & (robot_hit | disc_hit | seg_hit)
 
 
+def _command(velocity: Array, action: Array, commanded: Array, params: EnvParams) -> Array:
+    """``(N, 2)`` commanded velocity ``v + mu a``, boxed and speed-limited (m/s); zero for
+    the robots not ``commanded`` (``(N,)`` bool: not moving, or a non-finite action)."""
+    # Masked after the arithmetic, not before: a select on the action would change how
+    # XLA fuses (and rounds) ``v + mu a`` for every robot. A non-finite entry only
+    # reaches the rows the mask drops, and no gradient flows through the environment.
+    command = kin.command_velocity(
+        velocity,
+        action,
+        params.action_scale,
+        params.max_velocity_component,
+        params.max_speed,
+    )
+    return jnp.where(commanded[:, None], command, 0.0)
+
+
+def _move(
+    state: EnvState, command: Array, acting: Array, params: EnvParams
+) -> tuple[EnvState, Array]:
+    """Track ``command`` for one period (paper eq. 4, then the exact arc).
+
+    Returns the state one step on (position, heading, velocity and command of the
+    ``acting`` robots updated) and the ``(N,)`` forward speeds (m/s)."""
+    linear, angular = kin.omni_to_unicycle(
+        command,
+        state.heading,
+        params.turn_time_constant,
+        params.max_angular_speed,
+        params.heading_deadband,
+        params.stop_speed,
+    )
+    new_position, new_heading = kin.integrate_unicycle(
+        state.position, state.heading, linear, angular, params.dt, params.arc_threshold
+    )
+    position = jnp.where(acting[:, None], new_position, state.position)
+    heading = jnp.where(acting, new_heading, state.heading)
+    velocity = jnp.where(acting[:, None], kin.heading_velocity(linear, heading), 0.0)
+    moved = state.replace(
+        position=position,
+        heading=heading,
+        velocity=velocity,
+        command=command,
+        step=state.step + 1,
+    )
+    return moved, linear
+
+
+def _events(
+    state: EnvState, moved: EnvState, acting: Array, params: EnvParams
+) -> tuple[Array, Array]:
+    """``(N,)`` bool ``(collided_now, arrived_now)`` of the ``acting`` robots after the
+    move from ``state`` to ``moved``; a robot that collides does not arrive."""
+    collided_now = acting & collision_flags(moved, params.collision_margin, state.present(params))
+    reached = geo.norm(moved.goal - moved.position) <= params.goal_tolerance
+    return collided_now, acting & reached & ~collided_now
+
+
 class NavigationEnv:
     """Functional multi-robot navigation environment over a scenario generator.
 
     Args:
       scenario: a generator from :mod:`rvojax.scenarios` (fixes ``N``, ``S``, ``M``).
       kappa: neighbour slots in the observation (the paper's 5).
+      check_actions: checked mode: a moving robot's non-finite action is an error, raised
+        through :mod:`jax.experimental.checkify` (wrap ``step``/``step_env`` in
+        ``checkify.checkify`` to run them under ``jit``, ``vmap`` or ``scan``; called
+        eagerly they raise at once). Off (the default), such a robot is commanded zero
+        velocity and earns no reward bonus (:meth:`step_env`): a NaN from a diverged
+        policy then shows up as a penalty instead of passing as a plausible reward.
     """
 
-    def __init__(self, scenario: Scenario, kappa: int = 5) -> None:
+    def __init__(self, scenario: Scenario, kappa: int = 5, *, check_actions: bool = False) -> None:
         check_range("NavigationEnv", "kappa", kappa, 1, 64, integer=True)
+        if not isinstance(check_actions, bool):
+            raise ConfigError(f"NavigationEnv.check_actions must be a bool, got {check_actions!r}")
         self.scenario = scenario
         self.kappa = int(kappa)
+        self.check_actions = check_actions
 
     def __repr__(self) -> str:
-        return f"NavigationEnv({self.scenario!r}, kappa={self.kappa})"
+        checked = ", check_actions=True" if self.check_actions else ""
+        return f"NavigationEnv({self.scenario!r}, kappa={self.kappa}{checked})"
 
     @property
     def num_slots(self) -> int:
@@ -269,53 +362,14 @@ class NavigationEnv:
 
     def observe(self, state: EnvState, params: EnvParams) -> Observation:
         """Observation of every robot in ``state`` (pure; ``(N, ...)`` arrays)."""
-        return build_observation(
-            state.position,
-            state.heading,
-            state.velocity,
-            state.command,
-            state.goal,
-            state.radius,
-            state.present(params),
-            state.stopped,
-            state.segment,
-            state.segment_mask,
-            state.disc_position,
-            state.disc_radius,
-            state.disc_mask,
-            kappa=self.kappa,
-            safety_margin=params.safety_margin,
-            sensing_range=params.sensing_range,
-            desired_speed=params.desired_speed,
-            goal_tolerance=params.goal_tolerance,
-            disc_horizon=params.disc_horizon,
-            segment_horizon=params.segment_horizon,
-            inverse_time_offset=params.inverse_time_offset,
-        )
+        return build_observation(state.scene(params), params, kappa=self.kappa)
 
     def neighbour_terms(
         self, state: EnvState, params: EnvParams, command: Array | None = None
     ) -> NeighbourTerms:
         """RVO/VO terms of every robot in ``state`` against every candidate, judging
         ``command`` (``(N, 2)`` m/s; None: ``state.command``, what the observation sees)."""
-        return neighbour_terms(
-            state.position,
-            state.velocity,
-            state.command if command is None else command,
-            state.radius,
-            state.present(params),
-            state.stopped,
-            state.segment,
-            state.segment_mask,
-            state.disc_position,
-            state.disc_radius,
-            state.disc_mask,
-            safety_margin=params.safety_margin,
-            sensing_range=params.sensing_range,
-            disc_horizon=params.disc_horizon,
-            segment_horizon=params.segment_horizon,
-            inverse_time_offset=params.inverse_time_offset,
-        )
+        return neighbour_terms(state.scene(params, command), params)
 
     def reset(self, key: Array, params: EnvParams) -> tuple[Observation, EnvState]:
         """Draw a layout from the scenario and return ``(observation, state)``."""
@@ -349,7 +403,11 @@ class NavigationEnv:
           key: unused (the dynamics are deterministic); kept for the gymnax signature.
           state: :class:`EnvState`.
           action: ``(N, 2)`` velocity increments (the policy's output, nominally in
-            ``[-1, 1]``); ignored for robots that are not moving.
+            ``[-1, 1]``); ignored for robots that are not moving. A moving robot whose
+            action has a NaN or infinite entry is an error with ``check_actions``;
+            otherwise it is commanded zero velocity (it brakes and stands still) and its
+            reward gets no bonus (:func:`~rvojax.reward.rvo_reward`'s
+            ``valid_command``), so it is at most 0, never the free-space maximum.
           params: :class:`EnvParams`.
 
         Returns:
@@ -363,49 +421,24 @@ class NavigationEnv:
         """
         del key
         acting = state.moving
+        finite = jnp.all(jnp.isfinite(action), axis=-1)
+        if self.check_actions:
+            bad = acting & ~finite
+            checkify.check(
+                ~jnp.any(bad),
+                "NavigationEnv.step: moving robot {robot} got a non-finite action",
+                robot=jnp.argmax(bad),
+            )
         v_des = desired_velocity(
             state.position, state.goal, ~acting, params.desired_speed, params.goal_tolerance
         )
-        command = kin.command_velocity(
-            state.velocity,
-            action,
-            params.action_scale,
-            params.max_velocity_component,
-            params.max_speed,
-        )
-        command = jnp.where(acting[:, None], command, 0.0)
-
+        command = _command(state.velocity, action, acting & finite, params)
         # The reward judges the command against the cones of the pre-step state.
         terms = self.neighbour_terms(state, params, command)
         min_collision_time = jnp.min(terms.collision_time, axis=1, initial=jnp.inf)
 
-        linear, angular = kin.omni_to_unicycle(
-            command,
-            state.heading,
-            params.turn_time_constant,
-            params.max_angular_speed,
-            params.heading_deadband,
-            params.stop_speed,
-        )
-        new_position, new_heading = kin.integrate_unicycle(
-            state.position, state.heading, linear, angular, params.dt, params.arc_threshold
-        )
-        position = jnp.where(acting[:, None], new_position, state.position)
-        heading = jnp.where(acting, new_heading, state.heading)
-        velocity = jnp.where(acting[:, None], kin.heading_velocity(linear, heading), 0.0)
-        moved = state.replace(
-            position=position,
-            heading=heading,
-            velocity=velocity,
-            command=command,
-            step=state.step + 1,
-        )
-
-        collided_now = acting & collision_flags(
-            moved, params.collision_margin, state.present(params)
-        )
-        reached = geo.norm(moved.goal - moved.position) <= params.goal_tolerance
-        arrived_now = acting & reached & ~collided_now
+        moved, linear = _move(state, command, acting, params)
+        collided_now, arrived_now = _events(state, moved, acting, params)
         # A robot that stops this step is a static obstacle from now on: zero velocity, so
         # its neighbours' next observation and reward see it with a VO apex at 0.
         stopped_now = arrived_now | collided_now
@@ -415,7 +448,7 @@ class NavigationEnv:
             collided=state.collided | collided_now,
         )
         reward = rvo_reward(
-            command, v_des, min_collision_time, arrived_now, collided_now, params.reward
+            command, v_des, min_collision_time, arrived_now, collided_now, params.reward, finite
         )
         reward = jnp.where(acting, reward, 0.0)
 

@@ -1,4 +1,4 @@
-"""Differential-drive (unicycle) robot kinematics (SPEC section 2).
+"""Differential-drive (unicycle) robot kinematics (docs/method.md section 2).
 
 The policy commands an omnidirectional velocity; a differential-drive robot tracks it
 by turning toward it (paper eq. 4) and driving along its heading. Pure functions over

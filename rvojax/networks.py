@@ -1,4 +1,4 @@
-"""The BiGRU actor-critic of RL-RVO (paper section IV-B, SPEC section 5), in Flax linen.
+"""The BiGRU actor-critic of RL-RVO (paper section IV-B, docs/method.md section 5), in Flax linen.
 
 The neighbour sequence (``K`` 8-vectors, most dangerous last) runs through a forward and a
 backward GRU that skip masked slots, so padding never changes the result; the two final
@@ -17,11 +17,17 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from rvojax.observation import NEIGHBOUR_DIM, PROPRIO_DIM, Observation
 from rvojax.validation import ConfigError, check_choice, check_range
 
 Array = jax.Array
+
+# Upper bounds of the architecture: far above any useful size for this task (the paper's
+# is 256), low enough that a typo cannot ask for gigabytes of parameters.
+MAX_WIDTH = 4096
+MAX_LAYERS = 16
 
 ACTIVATIONS = {"relu": nn.relu, "tanh": jnp.tanh, "elu": nn.elu, "gelu": nn.gelu}
 
@@ -48,14 +54,21 @@ class NetworkConfig:
     log_std_init: float = -1.0
 
     def __post_init__(self) -> None:
-        check_range("NetworkConfig", "gru_hidden", self.gru_hidden, 1, 4096, integer=True)
+        o = "NetworkConfig"
+        check_range(o, "gru_hidden", self.gru_hidden, 1, MAX_WIDTH, integer=True)
         for name in ("actor_hidden", "critic_hidden"):
             widths = getattr(self, name)
             if not isinstance(widths, Sequence) or not all(
-                isinstance(w, int) and w > 0 for w in widths
+                isinstance(w, (int, np.integer)) and not isinstance(w, bool) for w in widths
             ):
-                raise ConfigError(f"NetworkConfig.{name} must be a tuple of positive ints")
-            object.__setattr__(self, name, tuple(widths))
+                raise ConfigError(f"{o}.{name} must be a tuple of positive ints")
+            if len(widths) > MAX_LAYERS:
+                raise ConfigError(
+                    f"{o}.{name} has {len(widths)} layers; at most {MAX_LAYERS} are allowed"
+                )
+            for index, width in enumerate(widths):
+                check_range(o, f"{name}[{index}]", width, 1, MAX_WIDTH, integer=True)
+            object.__setattr__(self, name, tuple(int(w) for w in widths))
         check_choice("NetworkConfig", "activation", self.activation, tuple(ACTIVATIONS))
         check_range("NetworkConfig", "log_std_init", self.log_std_init, -20.0, 2.0)
 

@@ -1,4 +1,4 @@
-"""RVO/VO observation of every robot (SPEC section 3), as pure functions of plain arrays.
+"""RVO/VO observation of every robot (docs/method.md section 3), as pure functions of a scene.
 
 For each ego robot ``i`` and each candidate neighbour (other robots, static discs, line
 segments) this module computes the 8-vector ``[apex_x, apex_y, l_x, l_y, r_x, r_y, d, r_e]``
@@ -6,9 +6,15 @@ and the expected collision time of the ego's commanded velocity, then keeps the
 ``kappa`` most dangerous candidates in the paper's order. Shapes use ``N`` robot slots,
 ``S`` segments, ``M`` static discs, ``C = N + M + S`` candidates and ``K = kappa`` slots;
 no function here has a batch axis over environments (``jax.vmap`` adds it).
+
+The kernels take a :class:`Scene` (the arrays of one environment, a pytree) and the
+constants as :class:`ObservationParams`, which :class:`~rvojax.env.EnvParams` satisfies;
+the environment builds the scene from its state and passes its own parameters.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -73,137 +79,168 @@ def desired_velocity(
     return jnp.where(far[:, None], desired_speed * geo.safe_unit(to_goal), 0.0)
 
 
+@struct.dataclass
+class Scene:
+    """What the observation reads of one environment: ``N`` robot slots, ``S`` segments,
+    ``M`` static discs. The environment builds it from its state
+    (:meth:`rvojax.env.EnvState.scene`).
+
+    Attributes:
+      position: ``(N, 2)`` robot positions (m).
+      heading: ``(N,)`` headings (rad).
+      velocity: ``(N, 2)`` actual world-frame velocities (m/s).
+      command: ``(N, 2)`` the commanded velocities the cones judge (m/s): the one of the
+        step that led here for the observation (zero after a reset), the new one for the
+        reward.
+      goal: ``(N, 2)`` goals (m).
+      radius: ``(N,)`` body radii (m); the ego uses ``R_c = radius + safety_margin``,
+        neighbours are sensed with their body radius.
+      present: ``(N,)`` bool robots that exist in the world (active slots, less the
+        robots removed after a collision); the others observe nothing and are not seen.
+      stopped: ``(N,)`` bool robots that no longer move (arrived or collided): they are
+        seen as static obstacles (VO apex).
+      segment, segment_mask: ``(S, 2, 2)`` line obstacles ``[[x0, y0], [x1, y1]]`` (m)
+        and their ``(S,)`` mask.
+      disc_position, disc_radius, disc_mask: ``(M, 2)`` centres (m), ``(M,)`` radii (m)
+        and ``(M,)`` mask of the static discs.
+    """
+
+    position: Array
+    heading: Array
+    velocity: Array
+    command: Array
+    goal: Array
+    radius: Array
+    present: Array
+    stopped: Array
+    segment: Array
+    segment_mask: Array
+    disc_position: Array
+    disc_radius: Array
+    disc_mask: Array
+
+
+class ObservationParams(Protocol):
+    """The constants the observation reads; :class:`rvojax.env.EnvParams` has them all.
+
+    Attributes:
+      safety_margin: added to the ego's body radius: ``R_c = radius + safety_margin`` (m).
+      sensing_range: robots and discs count when their centre is within this range;
+        segments are clipped to the sensing disc (m).
+      desired_speed: speed of the desired velocity toward the goal (m/s).
+      goal_tolerance: no desired velocity within this distance of the goal (m).
+      disc_horizon, segment_horizon: collision times at or beyond these count as none,
+        for robots and discs, and for segments (s).
+      inverse_time_offset: the 0.2 in ``r_e = 1 / (t_e + 0.2)`` (s).
+    """
+
+    safety_margin: float | Array
+    sensing_range: float | Array
+    desired_speed: float | Array
+    goal_tolerance: float | Array
+    disc_horizon: float | Array
+    segment_horizon: float | Array
+    inverse_time_offset: float | Array
+
+
+class _Discs(NamedTuple):
+    """Disc-shaped candidates: ``(M, 2)`` centres (m) and velocities (m/s), ``(M,)``
+    radii (m) and ``(M,)`` bool static flags (VO apex instead of RVO apex)."""
+
+    position: Array
+    velocity: Array
+    radius: Array
+    static: Array
+
+
 def _disc_terms(
-    ego_position: Array,
-    ego_velocity: Array,
-    ego_command: Array,
-    ego_radius: Array,
-    other_position: Array,
-    other_velocity: Array,
-    other_radius: Array,
-    other_static: Array,
-    valid: Array,
-    horizon: float | Array,
+    scene: Scene, ego_radius: Array, other: _Discs, valid: Array, horizon: float | Array
 ) -> tuple[Array, Array, Array, Array, Array]:
-    """Cone, distance and collision time for every (ego, disc) pair: ``(N, M, ...)``."""
-    relative = other_position[None, :, :] - ego_position[:, None, :]
-    combined = ego_radius[:, None] + other_radius[None, :]
+    """Cone, distance and collision time for every (ego, disc) pair: ``(N, M, ...)``.
+
+    ``ego_radius (N,)`` is ``R_c``; ``valid (N, M)`` marks the pairs that count."""
+    relative = other.position[None, :, :] - scene.position[:, None, :]
+    combined = ego_radius[:, None] + other.radius[None, :]
     left, right = geo.disc_cone(relative, combined)
-    static = other_static[None, :, None]
-    ego_v = ego_velocity[:, None, :]
-    other_v = other_velocity[None, :, :]
-    command = ego_command[:, None, :]
+    static = other.static[None, :, None]
+    ego_v = scene.velocity[:, None, :]
+    other_v = other.velocity[None, :, :]
+    command = scene.command[:, None, :]
     # RVO apex (v_i + v_j)/2 for moving neighbours, VO apex v_j for static ones.
     apex = jnp.where(static, other_v, 0.5 * (ego_v + other_v))
     relative_velocity = jnp.where(static, command - other_v, 2.0 * command - ego_v - other_v)
     inside = geo.in_cone(command, apex, left, right)
     time = geo.disc_collision_time(-relative, relative_velocity, combined)
     time = jnp.where(valid & inside & (time < horizon), time, jnp.inf)
-    distance = geo.norm(relative) - other_radius[None, :]
+    distance = geo.norm(relative) - other.radius[None, :]
     return apex, left, right, distance, time
 
 
 def _segment_terms(
-    ego_position: Array,
-    ego_command: Array,
-    ego_radius: Array,
-    segment: Array,
-    segment_mask: Array,
-    sensing_range: float | Array,
-    horizon: float | Array,
+    scene: Scene, ego_radius: Array, params: ObservationParams
 ) -> tuple[Array, Array, Array, Array, Array, Array]:
     """VO of every (ego, segment) pair after clipping to the sensing disc: ``(N, S, ...)``."""
-    p = ego_position[:, None, :]
+    p = scene.position[:, None, :]
     start, end, nonempty = geo.clip_segment_to_disc(
-        segment[None, :, 0, :], segment[None, :, 1, :], p, sensing_range
+        scene.segment[None, :, 0, :], scene.segment[None, :, 1, :], p, params.sensing_range
     )
-    valid = nonempty & segment_mask[None, :]
+    valid = nonempty & scene.segment_mask[None, :]
     radius = ego_radius[:, None]
     left, right = geo.segment_cone(p, start, end, radius)
-    command = jnp.broadcast_to(ego_command[:, None, :], left.shape)
+    command = jnp.broadcast_to(scene.command[:, None, :], left.shape)
     apex = jnp.zeros_like(left)
     inside = geo.in_cone(command, apex, left, right)
     time = geo.segment_collision_time(p, command, start, end, radius)
-    time = jnp.where(valid & inside & (time < horizon), time, jnp.inf)
+    time = jnp.where(valid & inside & (time < params.segment_horizon), time, jnp.inf)
     distance = geo.point_segment_distance(p, start, end)
     return apex, left, right, distance, time, valid
 
 
-def neighbour_terms(
-    position: Array,
-    velocity: Array,
-    command: Array,
-    radius: Array,
-    active: Array,
-    stopped: Array,
-    segment: Array,
-    segment_mask: Array,
-    disc_position: Array,
-    disc_radius: Array,
-    disc_mask: Array,
-    *,
-    safety_margin: float | Array,
-    sensing_range: float | Array,
-    disc_horizon: float | Array,
-    segment_horizon: float | Array,
-    inverse_time_offset: float | Array,
-) -> NeighbourTerms:
-    """RVO/VO terms of every robot against every candidate (robots, discs, segments).
+def neighbour_terms(scene: Scene, params: ObservationParams) -> NeighbourTerms:
+    """RVO/VO terms of every robot against every candidate (robots, discs, segments),
+    judging ``scene.command``.
 
     Args:
-      position, velocity, command: ``(N, 2)`` robot positions (m), actual velocities and
-        commanded velocities (m/s).
-      radius: ``(N,)`` body radii (m); the ego uses ``R_c = radius + safety_margin``,
-        neighbours are sensed with their body radius.
-      active: ``(N,)`` bool robot slots in use.
-      stopped: ``(N,)`` bool robots that no longer move (arrived or collided): they are
-        seen as static obstacles (VO apex).
-      segment, segment_mask: ``(S, 2, 2)`` line obstacles and their mask.
-      disc_position, disc_radius, disc_mask: ``(M, 2)``, ``(M,)``, ``(M,)`` static discs.
-      sensing_range: robots and discs count when their centre is within this range;
-        segments are clipped to the sensing disc (m).
-      disc_horizon, segment_horizon: collision times at or beyond these count as none (s).
-      inverse_time_offset: the 0.2 in ``r_e = 1 / (t_e + 0.2)`` (s).
+      scene: :class:`Scene` with ``N`` robot slots, ``M`` discs and ``S`` segments.
+      params: :class:`ObservationParams` (``safety_margin``, ``sensing_range``,
+        ``disc_horizon``, ``segment_horizon`` and ``inverse_time_offset`` are read).
 
     Returns:
       :class:`NeighbourTerms` over ``C = N + M + S`` candidates.
     """
+    position, present = scene.position, scene.present
     n = position.shape[0]
-    ego_radius = radius + safety_margin
+    ego_radius = scene.radius + params.safety_margin
     gap = geo.norm(position[None, :, :] - position[:, None, :])
     robot_valid = (
-        active[:, None] & active[None, :] & ~jnp.eye(n, dtype=bool) & (gap <= sensing_range)
+        present[:, None]
+        & present[None, :]
+        & ~jnp.eye(n, dtype=bool)
+        & (gap <= params.sensing_range)
     )
     robots = _disc_terms(
-        position,
-        velocity,
-        command,
+        scene,
         ego_radius,
-        position,
-        velocity,
-        radius,
-        stopped,
+        _Discs(position, scene.velocity, scene.radius, scene.stopped),
         robot_valid,
-        disc_horizon,
+        params.disc_horizon,
     )
-    disc_gap = geo.norm(disc_position[None, :, :] - position[:, None, :])
-    disc_valid = active[:, None] & disc_mask[None, :] & (disc_gap <= sensing_range)
+    disc_gap = geo.norm(scene.disc_position[None, :, :] - position[:, None, :])
+    disc_valid = present[:, None] & scene.disc_mask[None, :] & (disc_gap <= params.sensing_range)
     discs = _disc_terms(
-        position,
-        velocity,
-        command,
+        scene,
         ego_radius,
-        disc_position,
-        jnp.zeros_like(disc_position),
-        disc_radius,
-        jnp.ones_like(disc_mask),
+        _Discs(
+            scene.disc_position,
+            jnp.zeros_like(scene.disc_position),
+            scene.disc_radius,
+            jnp.ones_like(scene.disc_mask),
+        ),
         disc_valid,
-        disc_horizon,
+        params.disc_horizon,
     )
-    *segments, segment_valid = _segment_terms(
-        position, command, ego_radius, segment, segment_mask, sensing_range, segment_horizon
-    )
-    segment_valid = segment_valid & active[:, None]
+    *segments, segment_valid = _segment_terms(scene, ego_radius, params)
+    segment_valid = segment_valid & present[:, None]
 
     def cat(index: int) -> Array:
         return jnp.concatenate([robots[index], discs[index], segments[index]], axis=1)
@@ -211,7 +248,7 @@ def neighbour_terms(
     apex, left, right, distance, time = (cat(i) for i in range(5))
     valid = jnp.concatenate([robot_valid, disc_valid, segment_valid], axis=1)
     time = jnp.where(valid, time, jnp.inf)
-    inverse_time = geo.inverse_collision_time(time, inverse_time_offset)
+    inverse_time = geo.inverse_collision_time(time, params.inverse_time_offset)
     features = jnp.concatenate(
         [apex, left, right, distance[..., None], inverse_time[..., None]], axis=-1
     )
@@ -260,55 +297,32 @@ def select_neighbours(terms: NeighbourTerms, kappa: int) -> tuple[Array, Array]:
     return jnp.where(mask[..., None], neighbours, 0.0), mask
 
 
-def build_observation(
-    position: Array,
-    heading: Array,
-    velocity: Array,
-    command: Array,
-    goal: Array,
-    radius: Array,
-    active: Array,
-    stopped: Array,
-    segment: Array,
-    segment_mask: Array,
-    disc_position: Array,
-    disc_radius: Array,
-    disc_mask: Array,
-    *,
-    kappa: int,
-    safety_margin: float | Array,
-    sensing_range: float | Array,
-    desired_speed: float | Array,
-    goal_tolerance: float | Array,
-    disc_horizon: float | Array,
-    segment_horizon: float | Array,
-    inverse_time_offset: float | Array,
-) -> Observation:
-    """The full observation of every robot slot from plain arrays (see
-    :func:`neighbour_terms` for the arguments). ``command`` is the velocity commanded at
-    the step that led here (zero after a reset). Inactive slots get zero observations."""
-    terms = neighbour_terms(
-        position,
-        velocity,
-        command,
-        radius,
-        active,
-        stopped,
-        segment,
-        segment_mask,
-        disc_position,
-        disc_radius,
-        disc_mask,
-        safety_margin=safety_margin,
-        sensing_range=sensing_range,
-        disc_horizon=disc_horizon,
-        segment_horizon=segment_horizon,
-        inverse_time_offset=inverse_time_offset,
-    )
+def build_observation(scene: Scene, params: ObservationParams, *, kappa: int) -> Observation:
+    """The full observation of every robot slot.
+
+    Args:
+      scene: :class:`Scene`; ``scene.command`` is the velocity commanded at the step that
+        led here (zero after a reset).
+      params: :class:`ObservationParams` (every field is read).
+      kappa: neighbour slots ``K`` (static).
+
+    Returns:
+      :class:`Observation` with ``(N, 6)``, ``(N, K, 8)`` and ``(N, K)`` arrays; robots
+      that are not present get zero observations.
+    """
+    terms = neighbour_terms(scene, params)
     neighbours, mask = select_neighbours(terms, kappa)
-    v_des = desired_velocity(position, goal, stopped, desired_speed, goal_tolerance)
-    proprio = jnp.concatenate(
-        [velocity, v_des, heading[:, None], (radius + safety_margin)[:, None]], axis=-1
+    v_des = desired_velocity(
+        scene.position, scene.goal, scene.stopped, params.desired_speed, params.goal_tolerance
     )
-    proprio = jnp.where(active[:, None], proprio, 0.0)
+    proprio = jnp.concatenate(
+        [
+            scene.velocity,
+            v_des,
+            scene.heading[:, None],
+            (scene.radius + params.safety_margin)[:, None],
+        ],
+        axis=-1,
+    )
+    proprio = jnp.where(scene.present[:, None], proprio, 0.0)
     return Observation(proprio=proprio, neighbours=neighbours, neighbour_mask=mask)

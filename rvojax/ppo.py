@@ -1,4 +1,5 @@
-"""Pure-functional PPO for the shared multi-robot policy (paper section V, SPEC section 6).
+"""Pure-functional PPO for the shared multi-robot policy (paper section V; docs/method.md
+section 6).
 
 Every robot of every environment is one agent of one shared policy. The pieces are pure
 functions over named dataclasses:
@@ -8,15 +9,18 @@ functions over named dataclasses:
 - :func:`compute_gae`: advantages that bootstrap at truncation (time limit, or another
   robot's collision ending the episode) and not at termination;
 - :func:`ppo_losses`: clipped surrogate, value loss, entropy, KL;
-- :func:`update`: either standard PPO (epochs x minibatches of the joint loss, KL early
-  stop) or the paper's two phases (up to 50 full-batch policy steps with KL early stop,
-  then 50 value steps, each with its own Adam and learning rate);
+- :func:`update` with an update rule, one class per algorithm, each building its
+  optimisers once: :class:`JointUpdate` (standard PPO: epochs x minibatches of the joint
+  loss, KL early stop) or :class:`PaperUpdate` (the paper's two phases: up to 50
+  full-batch policy steps with KL early stop, then 50 value steps, each with its own Adam
+  and learning rate); ``PPOConfig.update_mode`` names the class (:func:`update_rule`);
 - :func:`make_iteration` returns one jittable ``iteration(runner) -> (runner, metrics)``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -49,9 +53,10 @@ class PPOConfig:
       gamma: discount.
       gae_lambda: GAE lambda.
       clip_eps: surrogate clip range.
-      update_mode: ``"joint"`` (standard PPO: ``epochs`` passes of ``minibatches``
-        minibatches over the joint loss) or ``"paper"`` (the authors': full-batch policy
-        steps with KL early stop, then value steps, separate Adams).
+      update_mode: the update algorithm, ``"joint"`` (:class:`JointUpdate`, standard
+        PPO: ``epochs`` passes of ``minibatches`` minibatches over the joint loss) or
+        ``"paper"`` (:class:`PaperUpdate`, the authors': full-batch policy steps with KL
+        early stop, then value steps, separate Adams).
       epochs, minibatches: joint mode's passes and minibatches per pass.
       skip_idle_minibatches: joint mode: each pass shuffles the acting samples (robots
         still navigating) in front of the idle ones (empty slots, arrived or removed
@@ -126,18 +131,18 @@ class PPOConfig:
         check_choice(o, "update_mode", self.update_mode, ("joint", "paper"))
         for name in ("actor_lr", "critic_lr", "encoder_lr"):
             check_range(o, name, getattr(self, name), 0.0, 1.0)
-        check_range(o, "value_coef", self.value_coef, 0.0)
-        check_range(o, "entropy_coef", self.entropy_coef, 0.0)
-        check_range(o, "reward_scale", self.reward_scale, 0.0, low_open=True)
+        check_range(o, "value_coef", self.value_coef, 0.0, 1e3)
+        check_range(o, "entropy_coef", self.entropy_coef, 0.0, 1e3)
+        check_range(o, "reward_scale", self.reward_scale, 0.0, 1e3, low_open=True)
         check_range(o, "ema_decay", self.ema_decay, 0.0, 1.0, high_open=True)
         if self.max_grad_norm is not None:
-            check_range(o, "max_grad_norm", self.max_grad_norm, 0.0, low_open=True)
+            check_range(o, "max_grad_norm", self.max_grad_norm, 0.0, 1e6, low_open=True)
         if self.target_kl is not None:
-            check_range(o, "target_kl", self.target_kl, 0.0, low_open=True)
+            check_range(o, "target_kl", self.target_kl, 0.0, 1e3, low_open=True)
 
     @classmethod
     def paper(cls, **overrides: Any) -> PPOConfig:
-        """The authors' settings (SPEC section 6 / paper Table II): full-batch, 450 steps
+        """The authors' settings (docs/method.md section 6 / paper Table II): full-batch, 450 steps
         per robot per epoch, actor lr 4e-6, critic lr 5e-5, 50 + 50 iterations, KL 0.01,
         no advantage normalisation, no truncation bootstrap, no gradient clipping."""
         values = dict(
@@ -220,9 +225,8 @@ def learning_rate_factor(config: PPOConfig, iteration: Array) -> Array:
 
     With ``anneal_lr``, linear from 1 to 0.1 over ``total_iterations``, then 0.1; else 1.
     Indexed by the PPO iteration rather than by optimiser steps: skipped idle minibatches
-    and KL-stopped epochs take no step, so an optax schedule on Adam's step count lagged
-    behind (a run of the default preset ended at 45 % of its learning rate where the
-    iteration schedule said 22 %; BENCHMARKS.md section 3).
+    and KL-stopped epochs take no step, so a schedule on Adam's step count lags behind
+    the run (by about a factor of two in the default preset).
     """
     if not config.anneal_lr:
         return jnp.ones((), jnp.float32)
@@ -233,43 +237,6 @@ def learning_rate_factor(config: PPOConfig, iteration: Array) -> Array:
 def _adam(lr: float, config: PPOConfig) -> optax.GradientTransformation:
     clip = [optax.clip_by_global_norm(config.max_grad_norm)] if config.max_grad_norm else []
     return optax.chain(*clip, optax.adam(lr, eps=1e-5))
-
-
-def make_optimizers(config: PPOConfig, params: Any) -> tuple[optax.GradientTransformation, ...]:
-    """The Adam optimisers of the chosen update mode.
-
-    Joint mode: one optimiser with a learning rate per parameter group (encoder, actor,
-    critic). Paper mode: an actor Adam over {encoder, actor} and a critic Adam over
-    {encoder, critic}, as the authors' two PyTorch optimisers over a shared encoder.
-    """
-    labels = param_labels(params)
-    if config.update_mode == "joint":
-        return (
-            optax.multi_transform(
-                {
-                    "actor": _adam(config.actor_lr, config),
-                    "critic": _adam(config.critic_lr, config),
-                    "encoder": _adam(config.encoder_lr, config),
-                },
-                labels,
-            ),
-        )
-    actor_mask = jax.tree.map(lambda lab: lab in ("actor", "encoder"), labels)
-    critic_mask = jax.tree.map(lambda lab: lab in ("critic", "encoder"), labels)
-    return (
-        optax.masked(_adam(config.actor_lr, config), actor_mask),
-        optax.masked(_adam(config.critic_lr, config), critic_mask),
-    )
-
-
-def init_train_state(config: PPOConfig, params: Any) -> TrainState:
-    optimizers = make_optimizers(config, params)
-    return TrainState(
-        params=params,
-        opt_states=tuple(tx.init(params) for tx in optimizers),
-        iteration=jnp.zeros((), jnp.int32),
-        ema_params=params,
-    )
 
 
 def sample_action(
@@ -423,14 +390,69 @@ def _apply(
     return optax.apply_updates(params, updates), opt_state
 
 
-def _joint_update(network, config, optimizers, train_state, batch, key):
-    (tx,) = optimizers
-    lr_factor = learning_rate_factor(config, train_state.iteration)
-    num = batch.weight.shape[0]
-    size = num // config.minibatches
+_LOSS_NAMES = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
 
-    def loss_fn(params, minibatch):
-        losses = ppo_losses(network, params, minibatch, config)
+
+def _zero_losses() -> dict[str, Array]:
+    return {k: jnp.zeros(()) for k in _LOSS_NAMES}
+
+
+def _kl_too_far(config: PPOConfig, approx_kl: Array) -> Array:
+    """``()`` bool: the KL early stop fires (never without ``target_kl``)."""
+    if config.target_kl is None:
+        return jnp.array(False)
+    return approx_kl > 1.5 * config.target_kl
+
+
+def _group_mask(groups: tuple[str, ...], params: Any) -> Any:
+    """``True`` on the leaves whose :func:`~rvojax.networks.param_labels` is in ``groups``."""
+    return jax.tree.map(lambda label: label in groups, param_labels(params))
+
+
+@dataclasses.dataclass(frozen=True)
+class _UpdateRule:
+    """What both update algorithms hold: the network, the config, and the optimiser
+    transforms built once from the config by the subclass's ``make_optimizers``."""
+
+    network: ActorCritic
+    config: PPOConfig
+    optimizers: tuple[optax.GradientTransformation, ...] = dataclasses.field(
+        init=False, repr=False, compare=False
+    )
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "optimizers", self.make_optimizers(self.config))
+
+    @staticmethod
+    def make_optimizers(config: PPOConfig) -> tuple[optax.GradientTransformation, ...]:
+        raise NotImplementedError
+
+
+@dataclasses.dataclass(frozen=True)
+class JointUpdate(_UpdateRule):
+    """Standard PPO: ``epochs`` passes of ``minibatches`` minibatches over the joint loss
+    (surrogate + ``value_coef`` x value loss - ``entropy_coef`` x entropy), stopping after
+    the epoch whose mean approximate KL exceeds ``1.5 * target_kl``.
+
+    One Adam with a learning rate per parameter group (encoder, actor, critic), built once
+    at construction (:attr:`optimizers`; its labels come from the parameter paths, so no
+    parameters are needed). ``rule(train_state, batch, key)`` returns the new train state
+    (iteration not advanced: :func:`update` does that) and the epoch-mean losses.
+    """
+
+    @staticmethod
+    def make_optimizers(config: PPOConfig) -> tuple[optax.GradientTransformation, ...]:
+        """``(adam,)``: one ``multi_transform`` over the three parameter groups."""
+        transforms = {
+            "actor": _adam(config.actor_lr, config),
+            "critic": _adam(config.critic_lr, config),
+            "encoder": _adam(config.encoder_lr, config),
+        }
+        return (optax.multi_transform(transforms, param_labels),)
+
+    def _loss(self, params: Any, minibatch: Batch) -> tuple[Array, dict[str, Array]]:
+        config = self.config
+        losses = ppo_losses(self.network, params, minibatch, config)
         total = (
             losses["policy_loss"]
             + config.value_coef * losses["value_loss"]
@@ -438,139 +460,207 @@ def _joint_update(network, config, optimizers, train_state, batch, key):
         )
         return total, losses
 
-    loss_names = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
-    zeros = {k: jnp.zeros(()) for k in loss_names}
+    def _minibatch_step(self, lr_factor: Array, carry: tuple[Any, Any], minibatch: Batch):
+        """One Adam step on ``minibatch``; returns ``(carry, (losses, stepped))``."""
+        (tx,) = self.optimizers
 
-    def step(carry, minibatch):
-        params, opt_state = carry
-        grads, losses = jax.grad(loss_fn, has_aux=True)(params, minibatch)
-        params, opt_state = _apply(tx, grads, opt_state, params, lr_factor)
-        return (params, opt_state), losses
+        def step(carry, minibatch):
+            params, opt_state = carry
+            grads, losses = jax.grad(self._loss, has_aux=True)(params, minibatch)
+            params, opt_state = _apply(tx, grads, opt_state, params, lr_factor)
+            return (params, opt_state), losses
 
-    def minibatch_step(carry, minibatch):
-        if not config.skip_idle_minibatches:
+        if not self.config.skip_idle_minibatches:
             carry, losses = step(carry, minibatch)
             return carry, (losses, jnp.array(True))
         # An all-idle minibatch would still move Adam's moments and the parameters.
         has_samples = jnp.any(minibatch.weight > 0)
         carry, losses = jax.lax.cond(
-            has_samples, step, lambda carry, _: (carry, zeros), carry, minibatch
+            has_samples, step, lambda carry, _: (carry, _zero_losses()), carry, minibatch
         )
         return carry, (losses, has_samples)
 
-    def epoch(carry, epoch_key):
-        params, opt_state, stopped, epochs_done = carry
-
-        def run(operand):
-            params, opt_state = operand
-            order = jax.random.permutation(epoch_key, num)
-            if config.skip_idle_minibatches:
-                # Stable sort: acting samples first, each group still randomly ordered.
-                order = order[jnp.argsort(batch.weight[order] <= 0, stable=True)]
-            order = order[: size * config.minibatches]
-            shuffled = jax.tree.map(
-                lambda x: x[order].reshape((config.minibatches, size, *x.shape[1:])), batch
-            )
-            (params, opt_state), (losses, ran) = jax.lax.scan(
-                minibatch_step, (params, opt_state), shuffled
-            )
-            weight = ran.astype(jnp.float32)
-            mean = lambda x: jnp.sum(x * weight) / jnp.maximum(weight.sum(), 1.0)
-            return params, opt_state, jax.tree.map(mean, losses)
-
-        def skip(operand):
-            params, opt_state = operand
-            return params, opt_state, zeros
-
-        params, opt_state, losses = jax.lax.cond(stopped, skip, run, (params, opt_state))
-        too_far = (
-            losses["approx_kl"] > 1.5 * config.target_kl
-            if config.target_kl is not None
-            else jnp.array(False)
+    def _epoch(self, batch: Batch, lr_factor: Array, operand: tuple[Any, Any], key: Array):
+        """One shuffled pass over ``batch``: ``(params, opt_state, mean losses)``."""
+        config = self.config
+        params, opt_state = operand
+        num = batch.weight.shape[0]
+        size = num // config.minibatches
+        order = jax.random.permutation(key, num)
+        if config.skip_idle_minibatches:
+            # Stable sort: acting samples first, each group still randomly ordered.
+            order = order[jnp.argsort(batch.weight[order] <= 0, stable=True)]
+        order = order[: size * config.minibatches]
+        shuffled = jax.tree.map(
+            lambda x: x[order].reshape((config.minibatches, size, *x.shape[1:])), batch
         )
-        epochs_done = epochs_done + (~stopped).astype(jnp.int32)
-        return (params, opt_state, stopped | too_far, epochs_done), (losses, ~stopped)
-
-    init = (
-        train_state.params,
-        train_state.opt_states[0],
-        jnp.array(False),
-        jnp.zeros((), jnp.int32),
-    )
-    (params, opt_state, _, epochs_done), (losses, ran) = jax.lax.scan(
-        epoch, init, jax.random.split(key, config.epochs)
-    )
-    weights = ran.astype(jnp.float32)
-    metrics = jax.tree.map(lambda x: jnp.sum(x * weights) / jnp.maximum(weights.sum(), 1.0), losses)
-    metrics["update_epochs"] = epochs_done
-    return train_state.replace(params=params, opt_states=(opt_state,)), metrics
-
-
-def _paper_update(network, config, optimizers, train_state, batch, key):
-    del key  # full-batch: no shuffling
-    actor_tx, critic_tx = optimizers
-    actor_state, critic_state = train_state.opt_states
-    lr_factor = learning_rate_factor(config, train_state.iteration)
-
-    def policy_loss(params):
-        losses = ppo_losses(network, params, batch, config)
-        return losses["policy_loss"] - config.entropy_coef * losses["entropy"], losses
-
-    def value_loss(params):
-        losses = ppo_losses(network, params, batch, config)
-        return losses["value_loss"], losses
-
-    def policy_cond(carry):
-        _, _, i, kl_exceeded, _ = carry
-        return (i < config.policy_iterations) & ~kl_exceeded
-
-    def policy_body(carry):
-        params, opt_state, i, _, _ = carry
-        grads, losses = jax.grad(policy_loss, has_aux=True)(params)
-        # Spinning-up style: stop before stepping once the policy has moved too far.
-        exceeded = (
-            losses["approx_kl"] > 1.5 * config.target_kl
-            if config.target_kl is not None
-            else jnp.array(False)
+        (params, opt_state), (losses, ran) = jax.lax.scan(
+            lambda carry, minibatch: self._minibatch_step(lr_factor, carry, minibatch),
+            (params, opt_state),
+            shuffled,
         )
-        new_params, new_state = _apply(actor_tx, grads, opt_state, params, lr_factor)
-        params = jax.tree.map(lambda a, b: jnp.where(exceeded, a, b), params, new_params)
-        opt_state = jax.tree.map(lambda a, b: jnp.where(exceeded, a, b), opt_state, new_state)
-        return params, opt_state, i + (~exceeded).astype(jnp.int32), exceeded, losses
+        weight = ran.astype(jnp.float32)
+        mean = lambda x: jnp.sum(x * weight) / jnp.maximum(weight.sum(), 1.0)
+        return params, opt_state, jax.tree.map(mean, losses)
 
-    first = ppo_losses(network, train_state.params, batch, config)
-    params, actor_state, policy_steps, _, last = jax.lax.while_loop(
-        policy_cond,
-        policy_body,
-        (train_state.params, actor_state, jnp.zeros((), jnp.int32), jnp.array(False), first),
+    def __call__(
+        self, train_state: TrainState, batch: Batch, key: Array
+    ) -> tuple[TrainState, dict[str, Array]]:
+        lr_factor = learning_rate_factor(self.config, train_state.iteration)
+
+        def epoch(carry, epoch_key):
+            params, opt_state, stopped, epochs_done = carry
+            params, opt_state, losses = jax.lax.cond(
+                stopped,
+                lambda operand: (*operand, _zero_losses()),
+                lambda operand: self._epoch(batch, lr_factor, operand, epoch_key),
+                (params, opt_state),
+            )
+            too_far = _kl_too_far(self.config, losses["approx_kl"])
+            epochs_done = epochs_done + (~stopped).astype(jnp.int32)
+            return (params, opt_state, stopped | too_far, epochs_done), (losses, ~stopped)
+
+        init = (
+            train_state.params,
+            train_state.opt_states[0],
+            jnp.array(False),
+            jnp.zeros((), jnp.int32),
+        )
+        (params, opt_state, _, epochs_done), (losses, ran) = jax.lax.scan(
+            epoch, init, jax.random.split(key, self.config.epochs)
+        )
+        weights = ran.astype(jnp.float32)
+        metrics = jax.tree.map(
+            lambda x: jnp.sum(x * weights) / jnp.maximum(weights.sum(), 1.0), losses
+        )
+        metrics["update_epochs"] = epochs_done
+        return train_state.replace(params=params, opt_states=(opt_state,)), metrics
+
+
+@dataclasses.dataclass(frozen=True)
+class PaperUpdate(_UpdateRule):
+    """The authors' two phases on the full batch: up to ``policy_iterations`` policy steps
+    (surrogate - ``entropy_coef`` x entropy), stopping before the step whose approximate KL
+    exceeds ``1.5 * target_kl``, then ``value_iterations`` value steps.
+
+    Two Adams, built once at construction (:attr:`optimizers`): an actor Adam over
+    {encoder, actor} and a critic Adam over {encoder, critic}, as the authors' two PyTorch
+    optimisers over a shared encoder. ``rule(train_state, batch, key)`` as
+    :class:`JointUpdate`'s (``key`` unused: no shuffling).
+    """
+
+    @staticmethod
+    def make_optimizers(config: PPOConfig) -> tuple[optax.GradientTransformation, ...]:
+        """``(actor_adam, critic_adam)``, each masked to its parameter groups."""
+        return (
+            optax.masked(
+                _adam(config.actor_lr, config),
+                functools.partial(_group_mask, ("actor", "encoder")),
+            ),
+            optax.masked(
+                _adam(config.critic_lr, config),
+                functools.partial(_group_mask, ("critic", "encoder")),
+            ),
+        )
+
+    def _policy_phase(self, params: Any, opt_state: Any, batch: Batch, lr_factor: Array):
+        """``(params, opt_state, steps taken, losses of the last step evaluated)``."""
+        network, config = self.network, self.config
+        actor_tx = self.optimizers[0]
+
+        def policy_loss(params):
+            losses = ppo_losses(network, params, batch, config)
+            return losses["policy_loss"] - config.entropy_coef * losses["entropy"], losses
+
+        def policy_cond(carry):
+            _, _, i, kl_exceeded, _ = carry
+            return (i < config.policy_iterations) & ~kl_exceeded
+
+        def policy_body(carry):
+            params, opt_state, i, _, _ = carry
+            grads, losses = jax.grad(policy_loss, has_aux=True)(params)
+            # Spinning-up style: stop before stepping once the policy has moved too far.
+            exceeded = _kl_too_far(config, losses["approx_kl"])
+            new_params, new_state = _apply(actor_tx, grads, opt_state, params, lr_factor)
+            params = jax.tree.map(lambda a, b: jnp.where(exceeded, a, b), params, new_params)
+            opt_state = jax.tree.map(lambda a, b: jnp.where(exceeded, a, b), opt_state, new_state)
+            return params, opt_state, i + (~exceeded).astype(jnp.int32), exceeded, losses
+
+        first = ppo_losses(network, params, batch, config)
+        params, opt_state, steps, _, last = jax.lax.while_loop(
+            policy_cond,
+            policy_body,
+            (params, opt_state, jnp.zeros((), jnp.int32), jnp.array(False), first),
+        )
+        return params, opt_state, steps, last
+
+    def __call__(
+        self, train_state: TrainState, batch: Batch, key: Array
+    ) -> tuple[TrainState, dict[str, Array]]:
+        del key  # full-batch: no shuffling
+        network, config = self.network, self.config
+        critic_tx = self.optimizers[1]
+        actor_state, critic_state = train_state.opt_states
+        lr_factor = learning_rate_factor(config, train_state.iteration)
+        params, actor_state, policy_steps, last = self._policy_phase(
+            train_state.params, actor_state, batch, lr_factor
+        )
+
+        def value_loss(params):
+            losses = ppo_losses(network, params, batch, config)
+            return losses["value_loss"], losses
+
+        def value_body(_, carry):
+            params, opt_state = carry
+            grads, _ = jax.grad(value_loss, has_aux=True)(params)
+            return _apply(critic_tx, grads, opt_state, params, lr_factor)
+
+        params, critic_state = jax.lax.fori_loop(
+            0, config.value_iterations, value_body, (params, critic_state)
+        )
+        metrics = dict(last)
+        metrics["update_epochs"] = policy_steps
+        return train_state.replace(params=params, opt_states=(actor_state, critic_state)), metrics
+
+
+UpdateRule = JointUpdate | PaperUpdate
+
+# The class of each ``PPOConfig.update_mode``: the config names the algorithm, the class
+# is it (each with its own optimisers); nothing downstream looks at the name again.
+UPDATE_RULES: dict[str, type[JointUpdate] | type[PaperUpdate]] = {
+    "joint": JointUpdate,
+    "paper": PaperUpdate,
+}
+
+
+def update_rule(network: ActorCritic, config: PPOConfig) -> UpdateRule:
+    """The update algorithm ``config.update_mode`` selects, its optimisers built once."""
+    return UPDATE_RULES[config.update_mode](network, config)
+
+
+def make_optimizers(config: PPOConfig) -> tuple[optax.GradientTransformation, ...]:
+    """The Adam optimisers of ``config``'s update rule (:meth:`JointUpdate.make_optimizers`
+    or :meth:`PaperUpdate.make_optimizers`); they need no parameters."""
+    return UPDATE_RULES[config.update_mode].make_optimizers(config)
+
+
+def init_train_state(config: PPOConfig, params: Any) -> TrainState:
+    """A fresh learner at ``params``: optimiser states of ``config``'s update rule,
+    iteration 0, the moving average at ``params``."""
+    return TrainState(
+        params=params,
+        opt_states=tuple(tx.init(params) for tx in make_optimizers(config)),
+        iteration=jnp.zeros((), jnp.int32),
+        ema_params=params,
     )
-
-    def value_body(_, carry):
-        params, opt_state = carry
-        grads, _ = jax.grad(value_loss, has_aux=True)(params)
-        return _apply(critic_tx, grads, opt_state, params, lr_factor)
-
-    params, critic_state = jax.lax.fori_loop(
-        0, config.value_iterations, value_body, (params, critic_state)
-    )
-    metrics = dict(last)
-    metrics["update_epochs"] = policy_steps
-    return train_state.replace(params=params, opt_states=(actor_state, critic_state)), metrics
 
 
 def update(
-    network: ActorCritic,
-    config: PPOConfig,
-    optimizers: tuple[optax.GradientTransformation, ...],
-    train_state: TrainState,
-    batch: Batch,
-    key: Array,
+    rule: UpdateRule, train_state: TrainState, batch: Batch, key: Array
 ) -> tuple[TrainState, dict[str, Array]]:
-    """One PPO update on a flat :class:`Batch` (mode from ``config.update_mode``)."""
-    if config.update_mode == "joint":
-        new_state, metrics = _joint_update(network, config, optimizers, train_state, batch, key)
-    else:
-        new_state, metrics = _paper_update(network, config, optimizers, train_state, batch, key)
+    """One PPO update on a flat :class:`Batch` with ``rule`` (:func:`update_rule`), then
+    the next iteration. ``train_state.opt_states`` must be ``rule``'s (same config)."""
+    new_state, metrics = rule(train_state, batch, key)
     return new_state.replace(iteration=train_state.iteration + 1), metrics
 
 
@@ -636,10 +726,10 @@ def make_iteration(
     ``collisions``, ``length_sum``) and ``mean_reward`` per acting robot-step.
     """
     network = ActorCritic(network_config)
+    rule = update_rule(network, config)
 
     def iteration(runner: Runner) -> tuple[Runner, dict[str, Array]]:
         train_state = runner.train_state
-        optimizers = make_optimizers(config, train_state.params)
         key, k_roll, k_update = jax.random.split(runner.key, 3)
         env_state, obs, transitions, counters = rollout(
             env,
@@ -653,7 +743,7 @@ def make_iteration(
             config.reward_scale,
         )
         batch = make_batch(network, train_state.params, transitions, obs, config)
-        train_state, metrics = update(network, config, optimizers, train_state, batch, k_update)
+        train_state, metrics = update(rule, train_state, batch, k_update)
         train_state = train_state.replace(
             ema_params=update_ema(train_state.ema_params, train_state.params, config.ema_decay)
         )

@@ -1,11 +1,13 @@
-"""Figures of the evaluation: metric curves versus robot number and episode trajectories.
+"""Figures: metric curves versus robot number, episode trajectories, training curves.
 
-Matplotlib (the ``plot`` extra) with the non-interactive Agg backend, so figures render on
-headless machines. Every function takes plain arrays or the JSON records written by
-:mod:`rvojax.evaluate`, so figures can be redrawn from ``results.json`` alone::
+Matplotlib (a core dependency) with the non-interactive Agg backend, so figures render on
+headless machines. Every function takes plain arrays or JSON-style records (such as those
+``results.json`` of :mod:`rvojax.evaluation` holds) and nothing of the evaluation itself,
+so figures can be redrawn from ``results.json`` alone::
 
     from rvojax import rendering
-    rendering.plot_metrics(json.load(open("eval_out/orca/results.json"))["results"], "m.png")
+    data = json.load(open("eval_out/orca/results.json"))
+    rendering.plot_metrics(data["results"], "m.png", paper=data["paper"])
 
 Units: positions in metres, speeds in m/s, travel times in steps of 0.1 s.
 """
@@ -59,78 +61,71 @@ def _finite(x: Any) -> float:
     return math.nan if x is None else float(x)
 
 
-def plot_metrics(
+PaperTable = Mapping[str, Mapping[str, Mapping[Any, Sequence[float | None]]]]
+
+
+def _paper_rows(paper: PaperTable | None) -> dict[str, dict[str, dict[int, list[float]]]]:
+    """``paper`` with integer robot numbers and ``None`` as NaN, so the in-memory table
+    and its ``results.json`` copy (string keys, ``null``) draw the same."""
+    return {
+        method: {
+            scenario: {int(n): [_finite(v) for v in row] for n, row in rows.items()}
+            for scenario, rows in scenarios.items()
+        }
+        for method, scenarios in (paper or {}).items()
+    }
+
+
+def _plot_policy_metric(
+    ax: Axes,
     results: Sequence[Mapping[str, Any]],
-    path: PathLike | None = None,
-    paper: Mapping[str, Mapping[str, Mapping[int, Sequence[float]]]] | None = None,
-    dpi: int = 120,
-) -> Figure | Path:
-    """Success rate, travel time and average speed versus robot number.
+    policies: Sequence[str],
+    scenario: str,
+    key: str,
+    std_key: str | None,
+    colors: np.ndarray,
+) -> None:
+    """One line per policy of metric ``key`` over the robot numbers (std as a band)."""
+    for p, policy in enumerate(policies):
+        rs = sorted(
+            (r for r in results if r["policy"] == policy and r["scenario"] == scenario),
+            key=lambda r: r["robots"],
+        )
+        if not rs:
+            continue
+        x = np.array([r["robots"] for r in rs])
+        y = np.array([_finite(r[key]) for r in rs])
+        ax.plot(x, y, marker="o", color=colors[p], label=policy, linewidth=2)
+        if std_key is not None:
+            s = np.array([_finite(r[std_key]) for r in rs])
+            ax.fill_between(x, y - s, y + s, color=colors[p], alpha=0.15, linewidth=0)
 
-    One row per scenario, one column per metric, one line per policy (std as a shaded
-    band, like the paper's Fig. 7), with the paper's RL-RVO and NH-ORCA numbers as grey
-    reference lines where the paper reports the scenario.
 
-    Args:
-      results: records with ``policy``, ``scenario``, ``robots`` and the metric keys of
-        :data:`rvojax.evaluate.SUMMARY_KEYS` (``None`` where undefined).
-      path: PNG file to write; ``None`` returns the figure instead.
-      paper: ``{method: {scenario: {robots: (success, tt, tt_std, speed, speed_std)}}}``;
-        default :data:`rvojax.evaluate.PAPER_RESULTS`.
-      dpi: resolution of the PNG.
+def _plot_paper_metric(
+    ax: Axes,
+    paper: Mapping[str, Mapping[str, Mapping[int, Sequence[float]]]],
+    scenario: str,
+    col: int,
+) -> None:
+    """The paper's methods as grey reference lines (column ``col`` of the metrics)."""
+    for method, table in paper.items():
+        ref = table.get(scenario, {})
+        if not ref:
+            continue
+        xs = sorted(ref)
+        ys = [ref[n][[0, 1, 3][col]] for n in xs]
+        ax.plot(
+            xs,
+            ys,
+            label=f"{method} (paper)",
+            markersize=4,
+            **_PAPER_STYLE.get(method, dict(color="0.5", linestyle="--", marker="x")),
+        )
 
-    Returns:
-      The written path, or the figure when ``path`` is None.
-    """
-    if paper is None:
-        from rvojax.evaluate import PAPER_RESULTS
 
-        paper = PAPER_RESULTS
-    policies = list(dict.fromkeys(r["policy"] for r in results))
-    scenarios = list(dict.fromkeys(r["scenario"] for r in results))
-    fig, axes = plt.subplots(
-        len(scenarios), 3, figsize=(13, 3.4 * len(scenarios) + 0.6), squeeze=False
-    )
-    colors = plt.get_cmap("tab10")(np.arange(max(len(policies), 1)) % 10)
-    for row, scenario in enumerate(scenarios):
-        for col, (key, std_key, label) in enumerate(_METRICS):
-            ax = axes[row, col]
-            for p, policy in enumerate(policies):
-                rs = sorted(
-                    (r for r in results if r["policy"] == policy and r["scenario"] == scenario),
-                    key=lambda r: r["robots"],
-                )
-                if not rs:
-                    continue
-                x = np.array([r["robots"] for r in rs])
-                y = np.array([_finite(r[key]) for r in rs])
-                ax.plot(x, y, marker="o", color=colors[p], label=policy, linewidth=2)
-                if std_key is not None:
-                    s = np.array([_finite(r[std_key]) for r in rs])
-                    ax.fill_between(x, y - s, y + s, color=colors[p], alpha=0.15, linewidth=0)
-            for method, table in paper.items():
-                ref = table.get(scenario, {})
-                if not ref:
-                    continue
-                xs = sorted(ref)
-                ys = [ref[n][[0, 1, 3][col]] for n in xs]
-                ax.plot(
-                    xs,
-                    ys,
-                    label=f"{method} (paper)",
-                    markersize=4,
-                    **_PAPER_STYLE.get(method, dict(color="0.5", linestyle="--", marker="x")),
-                )
-            if key == "success_rate":
-                ax.set_ylim(-0.03, 1.03)
-            ax.set_title(f"{scenario}: {label}", fontsize=10)
-            ax.set_xlabel("robots")
-            xs_all = {r["robots"] for r in results if r["scenario"] == scenario}
-            for table in paper.values():
-                xs_all |= set(table.get(scenario, {}))
-            ax.set_xticks(sorted(xs_all))
-            ax.grid(True, alpha=0.3)
-    handles: dict[str, Any] = {}  # one entry per label across all panels
+def _figure_legend(fig: Figure, axes: np.ndarray) -> None:
+    """One legend below the panels, one entry per label across all of them."""
+    handles: dict[str, Any] = {}
     for ax in axes.flat:
         for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
             handles.setdefault(lab, h)
@@ -141,6 +136,56 @@ def plot_metrics(
         ncol=min(len(handles), 6),
         frameon=False,
     )
+
+
+def plot_metrics(
+    results: Sequence[Mapping[str, Any]],
+    path: PathLike | None = None,
+    paper: PaperTable | None = None,
+    dpi: int = 120,
+) -> Figure | Path:
+    """Success rate, travel time and average speed versus robot number.
+
+    One row per scenario, one column per metric, one line per policy (std as a shaded
+    band, like the paper's Fig. 7), with reference methods (the paper's RL-RVO and
+    NH-ORCA) as grey lines where they report the scenario.
+
+    Args:
+      results: records with ``policy``, ``scenario``, ``robots`` and ``success_rate``,
+        ``travel_time_mean`` / ``_std``, ``avg_speed_mean`` / ``_std`` (``None`` where
+        undefined).
+      path: PNG file to write; ``None`` returns the figure instead.
+      paper: ``{method: {scenario: {robots: (success, tt, tt_std, speed, speed_std)}}}``
+        reference numbers (robot numbers may be strings and values ``None``, as in
+        ``results.json``'s ``paper``); default: no reference lines.
+        :func:`rvojax.evaluation.figures.plot_metrics` passes the paper's.
+      dpi: resolution of the PNG.
+
+    Returns:
+      The written path, or the figure when ``path`` is None.
+    """
+    paper_rows = _paper_rows(paper)
+    policies = list(dict.fromkeys(r["policy"] for r in results))
+    scenarios = list(dict.fromkeys(r["scenario"] for r in results))
+    fig, axes = plt.subplots(
+        len(scenarios), 3, figsize=(13, 3.4 * len(scenarios) + 0.6), squeeze=False
+    )
+    colors = plt.get_cmap("tab10")(np.arange(max(len(policies), 1)) % 10)
+    for row, scenario in enumerate(scenarios):
+        xs_all = {r["robots"] for r in results if r["scenario"] == scenario}
+        for table in paper_rows.values():
+            xs_all |= set(table.get(scenario, {}))
+        for col, (key, std_key, label) in enumerate(_METRICS):
+            ax = axes[row, col]
+            _plot_policy_metric(ax, results, policies, scenario, key, std_key, colors)
+            _plot_paper_metric(ax, paper_rows, scenario, col)
+            if key == "success_rate":
+                ax.set_ylim(-0.03, 1.03)
+            ax.set_title(f"{scenario}: {label}", fontsize=10)
+            ax.set_xlabel("robots")
+            ax.set_xticks(sorted(xs_all))
+            ax.grid(True, alpha=0.3)
+    _figure_legend(fig, axes)
     fig.tight_layout(rect=(0, 0.06 if len(scenarios) > 1 else 0.1, 1, 1))
     return _finish(fig, path, dpi)
 
@@ -228,6 +273,45 @@ def plot_training_curve(
     return _finish(fig, path, dpi)
 
 
+def _draw_robot(
+    ax: Axes,
+    track: np.ndarray,
+    goal: np.ndarray,
+    radius: float,
+    color: np.ndarray,
+    collided: bool,
+    marker_every: int,
+) -> None:
+    """One robot of :func:`plot_trajectories`: its ``(T, 2)`` path fading in, time dots,
+    start and final body discs, goal star and (if it collided) a red cross."""
+    if len(track) > 1:
+        seg = np.stack([track[:-1], track[1:]], axis=1)
+        fade = np.linspace(0.25, 1.0, len(seg))
+        rgba = np.tile(color, (len(seg), 1))
+        rgba[:, 3] = fade
+        ax.add_collection(LineCollection(seg, colors=rgba, linewidths=1.8, zorder=2))
+    if marker_every > 0 and len(track) > marker_every:
+        dots = track[marker_every::marker_every]
+        ax.plot(dots[:, 0], dots[:, 1], ".", color=color, markersize=3, zorder=3)
+    ax.add_patch(Circle(track[0], radius, fill=False, edgecolor=color, linewidth=1.2, zorder=3))
+    ax.add_patch(
+        Circle(
+            track[-1], radius, facecolor=color, edgecolor="k", linewidth=0.6, alpha=0.9, zorder=4
+        )
+    )
+    ax.plot(
+        *goal,
+        marker="*",
+        color=color,
+        markersize=11,
+        markeredgecolor="k",
+        markeredgewidth=0.5,
+        zorder=5,
+    )
+    if collided:
+        ax.plot(*track[-1], marker="x", color="red", markersize=10, markeredgewidth=2.5, zorder=6)
+
+
 def plot_trajectories(
     positions: np.ndarray,
     goal: np.ndarray,
@@ -285,34 +369,7 @@ def plot_trajectories(
             end = int(arrival_step[i]) + 1
         track = positions[:end, i]
         points.append(track)
-        if len(track) > 1:
-            seg = np.stack([track[:-1], track[1:]], axis=1)
-            fade = np.linspace(0.25, 1.0, len(seg))
-            rgba = np.tile(c, (len(seg), 1))
-            rgba[:, 3] = fade
-            ax.add_collection(LineCollection(seg, colors=rgba, linewidths=1.8, zorder=2))
-        if marker_every > 0 and len(track) > marker_every:
-            dots = track[marker_every::marker_every]
-            ax.plot(dots[:, 0], dots[:, 1], ".", color=c, markersize=3, zorder=3)
-        ax.add_patch(Circle(track[0], radius[i], fill=False, edgecolor=c, linewidth=1.2, zorder=3))
-        ax.add_patch(
-            Circle(
-                track[-1], radius[i], facecolor=c, edgecolor="k", linewidth=0.6, alpha=0.9, zorder=4
-            )
-        )
-        ax.plot(
-            *goal[i],
-            marker="*",
-            color=c,
-            markersize=11,
-            markeredgecolor="k",
-            markeredgewidth=0.5,
-            zorder=5,
-        )
-        if collided[i]:
-            ax.plot(
-                *track[-1], marker="x", color="red", markersize=10, markeredgewidth=2.5, zorder=6
-            )
+        _draw_robot(ax, track, goal[i], radius[i], c, bool(collided[i]), marker_every)
     if segments is not None and len(segments):
         for a, b in np.asarray(segments, np.float64):
             ax.plot([a[0], b[0]], [a[1], b[1]], color="0.1", linewidth=4, zorder=1)
@@ -358,7 +415,7 @@ def plot_trajectory_panels(
 
     Args:
       panels: ``(scenario, trajectory)`` pairs; a trajectory is the dict kept by
-        :class:`rvojax.evaluate.SettingResult` (``positions``, ``goal``, ``radius``,
+        :class:`rvojax.evaluation.SettingResult` (``positions``, ``goal``, ``radius``,
         ``active``, ``segments``, ``collided``, ``arrival_step``, ``arrived``,
         ``success``, ``length``).
       path: PNG to write; ``None`` returns the figure.

@@ -1,4 +1,5 @@
-"""The RVO-area and expected-collision-time shaped reward (paper eq. 5, SPEC section 4)."""
+"""The RVO-area and expected-collision-time shaped reward (paper eq. 5; docs/method.md
+section 4)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,9 @@ from rvojax import geometry as geo
 from rvojax.validation import check_range
 
 Array = jax.Array
+
+# Largest magnitude of a reward constant (per step; the paper's are below 4).
+REWARD_BOUND = 1000.0
 
 
 @struct.dataclass
@@ -44,10 +48,18 @@ class RewardParams:
     arrival_bonus: float = 0.0
 
     def __post_init__(self) -> None:
-        check_range("RewardParams", "time_offset", self.time_offset, 0.0, low_open=True)
-        check_range("RewardParams", "danger_time", self.danger_time, 0.0)
+        o = "RewardParams"
+        # Finite and bounded: a NaN or huge constant would pass into every reward and
+        # make the first update diverge. Bases may be negative, the weights may not (they
+        # scale penalties); a collision penalty is <= 0 and an arrival bonus >= 0.
+        for name in ("free_base", "risk_base", "danger_base"):
+            check_range(o, name, getattr(self, name), -REWARD_BOUND, REWARD_BOUND)
         for name in ("velocity_weight", "risk_weight", "danger_weight"):
-            check_range("RewardParams", name, getattr(self, name), 0.0)
+            check_range(o, name, getattr(self, name), 0.0, REWARD_BOUND)
+        check_range(o, "time_offset", self.time_offset, 0.0, 10.0, low_open=True)
+        check_range(o, "danger_time", self.danger_time, 0.0, 10.0)
+        check_range(o, "collision_penalty", self.collision_penalty, -REWARD_BOUND, 0.0)
+        check_range(o, "arrival_bonus", self.arrival_bonus, 0.0, REWARD_BOUND)
 
 
 def rvo_reward(
@@ -57,6 +69,7 @@ def rvo_reward(
     arrived: Array,
     collided: Array,
     params: RewardParams,
+    valid_command: Array | None = None,
 ) -> Array:
     """Per-robot RVO reward.
 
@@ -67,18 +80,29 @@ def rvo_reward(
         command over all in-range neighbours whose cone contains it (``inf`` if none) (s).
       arrived, collided: ``(...)`` bool, events of this step (for the optional extras).
       params: :class:`RewardParams`.
+      valid_command: ``(...)`` bool or None (all valid). False marks a command that
+        stands in for a non-finite action (the environment then commands zero velocity):
+        the constants ``a``, ``c``, ``danger_base`` and ``arrival_bonus`` count as
+        ``min(constant, 0)`` there, so such a step earns no bonus and its reward is at
+        most 0 (the weights are non-negative and ``collision_penalty <= 0``).
 
     Returns:
       ``(...)`` reward:
       ``a - b |v_cmd - v_des|`` outside the RVOs, ``c - d / (xi + f)`` inside with
       ``xi > 0.1``, and ``danger_base - e / (xi + f)`` when ``xi <= 0.1``.
     """
+
+    def bonus(value: float | Array) -> float | Array:
+        if valid_command is None:
+            return value
+        return jnp.where(valid_command, value, jnp.minimum(value, 0.0))
+
     in_rvo = jnp.isfinite(min_collision_time)
     xi = jnp.where(in_rvo, min_collision_time, 0.0)
     inverse = 1.0 / (xi + params.time_offset)
-    free = params.free_base - params.velocity_weight * geo.norm(command - desired)
-    risky = params.risk_base - params.risk_weight * inverse
-    danger = params.danger_base - params.danger_weight * inverse
+    free = bonus(params.free_base) - params.velocity_weight * geo.norm(command - desired)
+    risky = bonus(params.risk_base) - params.risk_weight * inverse
+    danger = bonus(params.danger_base) - params.danger_weight * inverse
     reward = jnp.where(in_rvo, jnp.where(xi > params.danger_time, risky, danger), free)
     reward = reward + jnp.where(collided, params.collision_penalty, 0.0)
-    return reward + jnp.where(arrived & ~collided, params.arrival_bonus, 0.0)
+    return reward + jnp.where(arrived & ~collided, bonus(params.arrival_bonus), 0.0)

@@ -175,6 +175,30 @@ class Snapshots:
     count: Array
 
 
+def _episode_stats(carry: _Carry) -> EpisodeStats:
+    """The :class:`EpisodeStats` of a finished loop's carry."""
+    final = carry.state
+    active = final.active
+    collided = final.collided & active
+    arrived = final.arrived & active
+    success = jnp.all(arrived | ~active, axis=1) & ~jnp.any(collided, axis=1)
+    per_robot_speed = carry.speed_sum / jnp.maximum(carry.moving_steps, 1)
+    mean_speed = jnp.sum(jnp.where(active, per_robot_speed, 0.0), 1) / jnp.maximum(
+        jnp.sum(active, 1), 1
+    )
+    return EpisodeStats(
+        success=success,
+        collision=jnp.any(collided, axis=1),
+        timeout=~success & ~jnp.any(collided, axis=1),
+        length=carry.length,
+        travel_steps=jnp.max(carry.arrival_step, axis=1),
+        mean_speed=mean_speed,
+        arrived=arrived,
+        collided=collided,
+        arrival_step=carry.arrival_step,
+    )
+
+
 def _run_batch(
     env: NavigationEnv,
     params: EnvParams,
@@ -263,32 +287,13 @@ def _run_batch(
     steps, carry, buffer, snaps = jax.lax.while_loop(
         cond, body, (jnp.zeros((), jnp.int32), carry, buffer, snaps)
     )
-    final = carry.state
-    active = final.active
-    collided = final.collided & active
-    arrived = final.arrived & active
-    success = jnp.all(arrived | ~active, axis=1) & ~jnp.any(collided, axis=1)
-    per_robot_speed = carry.speed_sum / jnp.maximum(carry.moving_steps, 1)
-    mean_speed = jnp.sum(jnp.where(active, per_robot_speed, 0.0), 1) / jnp.maximum(
-        jnp.sum(active, 1), 1
-    )
-    stats = EpisodeStats(
-        success=success,
-        collision=jnp.any(collided, axis=1),
-        timeout=~success & ~jnp.any(collided, axis=1),
-        length=carry.length,
-        travel_steps=jnp.max(carry.arrival_step, axis=1),
-        mean_speed=mean_speed,
-        arrived=arrived,
-        collided=collided,
-        arrival_step=carry.arrival_step,
-    )
+    stats = _episode_stats(carry)
     positions = None
     if record_positions:
         # Frames after the loop stopped were never written: every episode was frozen
         # there, so they hold the final positions.
         written = jnp.arange(frames) <= steps
-        positions = jnp.where(written[:, None, None, None], buffer, final.position[None])
+        positions = jnp.where(written[:, None, None, None], buffer, carry.state.position[None])
         positions = jnp.swapaxes(positions, 0, 1)
     snapshots = None
     if snapshot_every > 0:

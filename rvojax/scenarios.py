@@ -15,14 +15,14 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
-from typing import Protocol
+from typing import Any, Protocol
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from rvojax.validation import ConfigError, check_range
+from rvojax.validation import ConfigError, check_finite_array, check_range
 
 Array = jax.Array
 
@@ -30,6 +30,12 @@ Array = jax.Array
 # forgot the active mask would see no interaction with them.
 _PARK_ORIGIN = 1.0e4
 _PARK_SPACING = 10.0
+
+# Bounds of the scenario constants. Every coordinate of an arena stays within
+# MAX_EXTENT of the origin, far from the parked slots; bodies are at most MAX_BODY_RADIUS.
+MAX_ROBOTS = 1024
+MAX_EXTENT = 1000.0
+MAX_BODY_RADIUS = 10.0
 
 
 @struct.dataclass
@@ -143,9 +149,21 @@ def _random_headings(key: Array, n: int) -> Array:
 
 
 def _check_slots(owner: str, num_robots: int, num_slots: int | None) -> None:
-    check_range(owner, "num_robots", num_robots, 1, integer=True)
-    if num_slots is not None and num_slots < num_robots:
-        raise ConfigError(f"{owner}.slots = {num_slots} must be >= num_robots = {num_robots}")
+    check_range(owner, "num_robots", num_robots, 1, MAX_ROBOTS, integer=True)
+    if num_slots is not None:
+        check_range(owner, "slots", num_slots, 1, MAX_ROBOTS, integer=True)
+        if num_slots < num_robots:
+            raise ConfigError(f"{owner}.slots = {num_slots} must be >= num_robots = {num_robots}")
+
+
+def _check_lengths(owner: str, config: object, names: tuple[str, ...]) -> None:
+    """Each named field is a length in ``(0, MAX_EXTENT]`` m."""
+    for name in names:
+        check_range(owner, name, getattr(config, name), 0.0, MAX_EXTENT, low_open=True)
+
+
+def _check_body_radius(owner: str, body_radius: float) -> None:
+    check_range(owner, "body_radius", body_radius, 0.0, MAX_BODY_RADIUS, low_open=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -176,9 +194,9 @@ class CircleScenario:
     def __post_init__(self) -> None:
         owner = "CircleScenario"
         _check_slots(owner, self.num_robots, self.slots)
-        check_range(owner, "radius", self.radius, 0.0, low_open=True)
-        check_range(owner, "body_radius", self.body_radius, 0.0, low_open=True)
-        check_range(owner, "position_jitter", self.position_jitter, 0.0)
+        _check_lengths(owner, self, ("radius",))
+        _check_body_radius(owner, self.body_radius)
+        check_range(owner, "position_jitter", self.position_jitter, 0.0, MAX_EXTENT)
         if self.min_robots is not None:
             check_range(owner, "min_robots", self.min_robots, 1, self.num_robots, integer=True)
         if self.num_robots > 1:
@@ -271,10 +289,17 @@ class RandomScenario:
     def __post_init__(self) -> None:
         owner = "RandomScenario"
         _check_slots(owner, self.num_robots, self.slots)
-        check_range(owner, "size", self.size, 0.0, low_open=True)
-        check_range(owner, "body_radius", self.body_radius, 0.0, low_open=True)
+        _check_lengths(owner, self, ("size",))
+        _check_body_radius(owner, self.body_radius)
         check_range(owner, "candidates", self.candidates, 1, 4096, integer=True)
-        check_range(owner, "min_distance", self.min_distance, 2.0 * self.body_radius, low_open=True)
+        check_range(
+            owner,
+            "min_distance",
+            self.min_distance,
+            2.0 * self.body_radius,
+            MAX_EXTENT,
+            low_open=True,
+        )
         capacity = _lattice_capacity(self.size, self.min_distance)
         if 2 * self.num_robots > capacity:
             raise ConfigError(
@@ -378,8 +403,8 @@ class CorridorScenario:
     def __post_init__(self) -> None:
         owner = "CorridorScenario"
         _check_slots(owner, self.num_robots, self.slots)
-        for name in ("length", "width", "row_offset", "spacing", "body_radius", "wall_clearance"):
-            check_range(owner, name, getattr(self, name), 0.0, low_open=True)
+        _check_lengths(owner, self, ("length", "width", "row_offset", "spacing", "wall_clearance"))
+        _check_body_radius(owner, self.body_radius)
         if self.spacing <= 2 * self.body_radius:
             raise ConfigError(
                 f"CorridorScenario.spacing = {self.spacing} must exceed twice body_radius "
@@ -485,38 +510,16 @@ class LayoutScenario:
 
     def __post_init__(self) -> None:
         owner = "LayoutScenario"
-        start = np.asarray(self.start, np.float32)
-        goal = np.asarray(self.goal, np.float32)
-        if start.ndim != 2 or start.shape[1] != 2 or start.shape[0] < 1:
-            raise ConfigError(f"{owner}.start must have shape (N, 2), got {start.shape}")
-        if goal.shape != start.shape:
-            raise ConfigError(f"{owner}.goal must have shape {start.shape}, got {goal.shape}")
+        start, goal, radius = _layout_robots(owner, self.start, self.goal, self.radius)
         n = start.shape[0]
         _check_slots(owner, n, self.slots)
-        radius = np.broadcast_to(np.asarray(self.radius, np.float32), (n,)).copy()
-        if np.any(radius <= 0) or not np.all(np.isfinite(radius)):
-            raise ConfigError(f"{owner}.radius must be positive and finite, got {radius}")
-        for name, arr in (("start", start), ("goal", goal)):
-            if not np.all(np.isfinite(arr)):
-                raise ConfigError(f"{owner}.{name} must be finite")
-        gaps = np.linalg.norm(start[:, None] - start[None], axis=-1) + np.eye(n) * 1e9
-        touching = gaps <= radius[:, None] + radius[None, :]
-        if np.any(touching):
-            i, j = np.argwhere(touching)[0]
-            raise ConfigError(f"{owner}: robots {i} and {j} overlap at their starts")
         heading = None
         if self.heading is not None:
             heading = np.asarray(self.heading, np.float32)
             if heading.shape != (n,):
                 raise ConfigError(f"{owner}.heading must have shape ({n},), got {heading.shape}")
-        segments = np.zeros((0, 2, 2), np.float32)
-        if self.segments is not None:
-            segments = np.asarray(self.segments, np.float32).reshape(-1, 2, 2)
-        discs = np.zeros((0, 3), np.float32)
-        if self.discs is not None:
-            discs = np.asarray(self.discs, np.float32).reshape(-1, 3)
-            if np.any(discs[:, 2] <= 0):
-                raise ConfigError(f"{owner}.discs radii (third column) must be positive")
+            check_finite_array(owner, "heading", heading, -MAX_EXTENT, MAX_EXTENT)
+        segments, discs = _layout_obstacles(owner, self.segments, self.discs)
         _check_clear_of_obstacles(owner, start, radius, segments, discs)
         for name, value in (
             ("start", start),
@@ -558,6 +561,48 @@ class LayoutScenario:
         )
 
 
+def _layout_robots(
+    owner: str, start: Any, goal: Any, radius: Any
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validated ``(N, 2)`` starts and goals and ``(N,)`` radii of a fixed layout."""
+    start = np.asarray(start, np.float32)
+    goal = np.asarray(goal, np.float32)
+    if start.ndim != 2 or start.shape[1] != 2 or start.shape[0] < 1:
+        raise ConfigError(f"{owner}.start must have shape (N, 2), got {start.shape}")
+    if goal.shape != start.shape:
+        raise ConfigError(f"{owner}.goal must have shape {start.shape}, got {goal.shape}")
+    n = start.shape[0]
+    radius = np.broadcast_to(np.asarray(radius, np.float32), (n,)).copy()
+    if np.any(radius <= 0) or not np.all(np.isfinite(radius)):
+        raise ConfigError(f"{owner}.radius must be positive and finite, got {radius}")
+    check_finite_array(owner, "radius", radius, 0.0, MAX_BODY_RADIUS)
+    for name, arr in (("start", start), ("goal", goal)):
+        if not np.all(np.isfinite(arr)):
+            raise ConfigError(f"{owner}.{name} must be finite")
+        check_finite_array(owner, name, arr, -MAX_EXTENT, MAX_EXTENT)
+    gaps = np.linalg.norm(start[:, None] - start[None], axis=-1) + np.eye(n) * 1e9
+    touching = gaps <= radius[:, None] + radius[None, :]
+    if np.any(touching):
+        i, j = np.argwhere(touching)[0]
+        raise ConfigError(f"{owner}: robots {i} and {j} overlap at their starts")
+    return start, goal, radius
+
+
+def _layout_obstacles(owner: str, segments: Any, discs: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Validated ``(S, 2, 2)`` segments and ``(M, 3)`` discs of a fixed layout (None: none)."""
+    segment_array = np.zeros((0, 2, 2), np.float32)
+    if segments is not None:
+        segment_array = np.asarray(segments, np.float32).reshape(-1, 2, 2)
+        check_finite_array(owner, "segments", segment_array, -MAX_EXTENT, MAX_EXTENT)
+    disc_array = np.zeros((0, 3), np.float32)
+    if discs is not None:
+        disc_array = np.asarray(discs, np.float32).reshape(-1, 3)
+        check_finite_array(owner, "discs", disc_array, -MAX_EXTENT, MAX_EXTENT)
+        if np.any(disc_array[:, 2] <= 0):
+            raise ConfigError(f"{owner}.discs radii (third column) must be positive")
+    return segment_array, disc_array
+
+
 def _check_clear_of_obstacles(
     owner: str, start: np.ndarray, radius: np.ndarray, segments: np.ndarray, discs: np.ndarray
 ) -> None:
@@ -597,9 +642,10 @@ class MixtureScenario:
             )
         if self.probabilities is not None:
             p = np.asarray(self.probabilities, np.float64)
-            if p.shape != (len(self.scenarios),) or np.any(p < 0) or p.sum() <= 0:
+            bad = p.shape != (len(self.scenarios),) or not np.all(np.isfinite(p))
+            if bad or np.any(p < 0) or p.sum() <= 0:
                 raise ConfigError(
-                    "MixtureScenario.probabilities must be non-negative, one per scenario, "
+                    "MixtureScenario.probabilities must be finite, non-negative, one per scenario, "
                     f"with a positive sum; got {self.probabilities}"
                 )
 

@@ -54,6 +54,10 @@ def _decode(tp: Any, value: Any, where: str) -> Any:
         args = typing.get_args(tp)
         item = args[0] if args else Any
         return tuple(_decode(item, v, f"{where}[{i}]") for i, v in enumerate(value))
+    return _decode_scalar(tp, value, where)
+
+
+def _decode_scalar(tp: Any, value: Any, where: str) -> Any:
     # JSON scalars of the wrong type would slip past the range checks (which skip
     # non-numbers) and fail later, far from the config; reject them here.
     number = isinstance(value, (int, float)) and not isinstance(value, bool)

@@ -9,6 +9,7 @@ user wrote.
 from __future__ import annotations
 
 import math
+import re
 from typing import Any
 
 import numpy as np
@@ -59,3 +60,39 @@ def check_choice(owner: str, name: str, value: Any, choices: tuple[Any, ...]) ->
     """Raise :class:`ConfigError` unless ``value`` is one of ``choices``."""
     if value not in choices:
         raise ConfigError(f"{owner}.{name} = {value!r} is not one of {choices}")
+
+
+def check_finite_array(
+    owner: str, name: str, values: Any, low: float = -math.inf, high: float = math.inf
+) -> None:
+    """Raise :class:`ConfigError` unless every entry of ``values`` (a NumPy-convertible
+    array of numbers) is finite and in ``[low, high]``; the message names the field, the
+    range and the first bad entry."""
+    array = np.asarray(values, np.float64)
+    bad = ~np.isfinite(array) | (array < low) | (array > high)
+    if np.any(bad):
+        index = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise ConfigError(
+            f"{owner}.{name}{list(index)} = {float(array[index])!r} is outside the allowed range "
+            f"[{low}, {high}] (every entry must be finite and in range)"
+        )
+
+
+_PATH_COMPONENT = re.compile(r"[A-Za-z0-9._-]+")
+
+
+def check_path_component(owner: str, name: str, value: Any, max_length: int = 128) -> None:
+    """Raise :class:`ConfigError` unless ``value`` is a safe single path component: a
+    non-empty string of letters, digits, ``-``, ``_`` and ``.``, at most ``max_length``
+    characters, and not ``.`` or ``..`` (so it names one entry inside a directory)."""
+    ok = (
+        isinstance(value, str)
+        and len(value) <= max_length
+        and _PATH_COMPONENT.fullmatch(value) is not None
+        and value not in (".", "..")
+    )
+    if not ok:
+        raise ConfigError(
+            f"{owner}.{name} = {value!r} must be a non-empty name of at most {max_length} "
+            "letters, digits, '-', '_' and '.' (one path component, not '.' or '..')"
+        )

@@ -131,6 +131,57 @@ def make_state():
     return build_state
 
 
+def _flat_leaves(tree) -> dict:
+    """``{path: numpy array}`` with PRNG keys as their raw data."""
+    import jax
+    import jax.numpy as jnp
+
+    out = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        if jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+            leaf = jax.random.key_data(leaf)
+        out[jax.tree_util.keystr(path)] = np.asarray(leaf)
+    return out
+
+
+def _assert_bitwise_equal(a, b) -> None:
+    fa, fb = _flat_leaves(a), _flat_leaves(b)
+    assert fa.keys() == fb.keys()
+    for k in fa:
+        assert fa[k].dtype == fb[k].dtype and fa[k].shape == fb[k].shape, k
+        assert fa[k].tobytes() == fb[k].tobytes(), k
+
+
+@pytest.fixture(scope="session")
+def assert_bitwise_equal():
+    """``assert_bitwise_equal(a, b)``: same tree, dtypes, shapes and bytes (PRNG keys by
+    their data). For the same program run twice (resume, determinism) only."""
+    return _assert_bitwise_equal
+
+
+def _perturbed_params(network, kappa: int, seed: int = 0):
+    import jax
+
+    from rvojax.networks import init_params
+
+    @jax.jit
+    def perturbed(key):
+        # Off the initial values (which hold many exact zeros and ones).
+        leaves, tree = jax.tree.flatten(init_params(network, key, kappa))
+        keys = jax.random.split(jax.random.fold_in(key, 1), len(leaves))
+        noisy = [x + 0.1 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys, strict=True)]
+        return jax.tree.unflatten(tree, noisy)
+
+    return perturbed(jax.random.key(seed))
+
+
+@pytest.fixture(scope="session")
+def make_perturbed_params():
+    """``make_perturbed_params(network_config, kappa, seed=0)``: network parameters off
+    their initial values, so round trips cannot pass on zeros and ones."""
+    return _perturbed_params
+
+
 @pytest.fixture(scope="module")
 def persistent_compilation_cache(tmp_path_factory):
     """A persistent XLA cache for one test module (opt in with

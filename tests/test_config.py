@@ -1,14 +1,24 @@
-"""Training configuration: presets match SPEC section 6 and their documented intent, stage
+"""Training configuration: presets match docs/method.md section 6 and their documented intent, stage
 scenarios and PPO overrides, and every bad value raises ConfigError naming the field."""
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import types
+import typing
 
 import pytest
 
-from rvojax import CircleScenario, ConfigError, EnvParams, MixtureScenario, RandomScenario
+from rvojax import (
+    CircleScenario,
+    ConfigError,
+    CorridorScenario,
+    EnvParams,
+    MixtureScenario,
+    RandomScenario,
+    RewardParams,
+)
 from rvojax.config import (
     PRESETS,
     Leg,
@@ -269,3 +279,97 @@ def test_train_config_validation(kwargs, pattern):
 def test_train_config_accepts_lists_of_stages():
     config = TrainConfig(stages=[StageConfig(2, 1)], max_minutes=None)
     assert config.stages == (StageConfig(2, 1),) and config.max_minutes is None
+
+
+# ---------------------------------------------------------------------------------------
+# Every numeric field of every config class: finite and in range, the field named
+# ---------------------------------------------------------------------------------------
+CONFIG_CLASSES = (
+    RewardParams,
+    EnvParams,
+    PPOConfig,
+    NetworkConfig,
+    CircleScenario,
+    RandomScenario,
+    CorridorScenario,
+    StageConfig,
+    ValidationConfig,
+    SelectionConfig,
+    TrainConfig,
+)
+
+
+def _number_kind(tp):
+    """``"scalar"`` for int/float (or optional) fields, ``"tuple"`` for tuples of ints."""
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        options = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _number_kind(options[0]) if len(options) == 1 else None
+    if tp in (int, float):
+        return "scalar"
+    if typing.get_origin(tp) is tuple and typing.get_args(tp)[0] is int:
+        return "tuple"
+    return None
+
+
+NUMERIC_FIELDS = [
+    pytest.param(cls, field.name, kind, id=f"{cls.__name__}.{field.name}")
+    for cls in CONFIG_CLASSES
+    for field in dataclasses.fields(cls)
+    if (kind := _number_kind(typing.get_type_hints(cls)[field.name]))
+]
+
+
+def test_the_sweep_covers_the_reward_constants():
+    ids = {p.id for p in NUMERIC_FIELDS}
+    for name in ("free_base", "risk_base", "danger_base", "collision_penalty", "arrival_bonus"):
+        assert f"RewardParams.{name}" in ids
+    assert {"NetworkConfig.actor_hidden", "TrainConfig.max_minutes"} <= ids
+    assert len(ids) > 80
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf], ids=["nan", "inf", "-inf"])
+@pytest.mark.parametrize(("cls", "name", "kind"), NUMERIC_FIELDS)
+def test_every_numeric_field_rejects_non_finite_values(cls, name, kind, value):
+    """``--set section.field=nan`` (or inf) fails at construction, naming the field."""
+    bad = (value,) if kind == "tuple" else value
+    with pytest.raises(ConfigError, match=rf"{cls.__name__}\.{name}\b"):
+        cls(**{name: bad})
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "pattern"),
+    [
+        (dict(circle_radius=1e4), r"StageConfig\.circle_radius = .*allowed range"),
+        (dict(circle_radius=math.nan), r"StageConfig\.circle_radius"),
+        (dict(position_jitter=1e4), r"StageConfig\.position_jitter"),
+        # Unused without random episodes, but still a bad value.
+        (dict(random_size=math.nan), r"StageConfig\.random_size"),
+        (dict(random_size=-1.0), r"StageConfig\.random_size"),
+        (dict(num_robots=4, min_robots=5), r"StageConfig\.min_robots"),
+        (dict(env="train"), r"StageConfig\.env"),
+    ],
+)
+def test_stage_config_names_its_own_fields(kwargs, pattern):
+    with pytest.raises(ConfigError, match=pattern):
+        StageConfig(**kwargs)
+
+
+def test_train_config_max_minutes_is_bounded():
+    with pytest.raises(ConfigError, match=r"TrainConfig\.max_minutes = .*allowed range"):
+        TrainConfig(max_minutes=1e7)
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["", ".", "..", "../../x", "runs/x", "/abs", "a b", "x\\y", "tab\t", "é", "n" * 129, 3, None],
+)
+def test_train_config_name_is_one_safe_path_component(name):
+    """The name becomes ``runs/<name>``: it must stay one directory inside runs/."""
+    with pytest.raises(ConfigError, match=r"TrainConfig\.name = .*one path component"):
+        TrainConfig(name=name)
+
+
+@pytest.mark.parametrize("name", ["default", "my-run", "run_1.2", "A.b-c_9", "..x", "n" * 128])
+def test_train_config_accepts_safe_names(name):
+    assert TrainConfig(name=name).name == name
+    assert default_config(name=name).name == name

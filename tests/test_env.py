@@ -1,8 +1,9 @@
-"""NavigationEnv: gymnax contract, episode rules (SPEC sections 1-4), auto-reset,
+"""NavigationEnv: gymnax contract, episode rules (docs/method.md sections 1-4), auto-reset,
 inactive slots, determinism, batching, fuzzing and parameter validation."""
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from jax.experimental import checkify
 
 from rvojax import (
     CircleScenario,
@@ -23,6 +25,10 @@ from rvojax import (
     RandomScenario,
 )
 from rvojax.env import collision_flags
+
+# These programs run for milliseconds: compile them without LLVM's optimisation passes
+# (the same XLA graph, about half the compile time).
+quick_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
 
 SLOTS, SEGS, DISCS = 4, 2, 1
 FAR_WALLS = [[[50.0, 50.0], [60.0, 50.0]], [[50.0, -50.0], [60.0, -50.0]]]
@@ -39,9 +45,10 @@ TRAIN = EnvParams.train(reset_on_collision=False)
 EVAL = EnvParams.evaluation(reset_on_collision=False)
 KEY = jax.random.key(0)
 
-_reset = jax.jit(ENV.reset)
-_step_env = jax.jit(ENV.step_env)
-_step = jax.jit(ENV.step)
+_reset = quick_jit(ENV.reset)
+_step_env = quick_jit(ENV.step_env)
+_step = quick_jit(ENV.step)
+_collision_flags = quick_jit(collision_flags)
 
 
 @pytest.fixture(scope="module")
@@ -69,8 +76,20 @@ def step_env(state, action=None, params=TRAIN):
 
 
 def assert_trees_equal(a, b):
+    """Bit for bit: for the same program run twice only."""
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def assert_trees_close(a, b):
+    """Floats to float32 round-off, everything else exactly: for the same computation in
+    two compiled programs (XLA may fuse and reorder them differently)."""
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        x, y = np.asarray(x), np.asarray(y)
+        if np.issubdtype(x.dtype, np.floating):
+            np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-6)
+        else:
+            np.testing.assert_array_equal(x, y)
 
 
 # ---------------------------------------------------------------------------------------
@@ -112,7 +131,7 @@ def test_reset_observation_by_hand():
     env = NavigationEnv(
         LayoutScenario([[0.0, 0.0], [1.0, 0.0]], [[0.0, 3.0], [1.0, -3.0]], heading=[0.5, -2.0])
     )
-    obs, _ = to_np(jax.jit(env.reset)(KEY, TRAIN))
+    obs, _ = to_np(quick_jit(env.reset)(KEY, TRAIN))
     np.testing.assert_allclose(
         obs.proprio, [[0, 0, 0, 1.5, 0.5, 0.3], [0, 0, 0, -1.5, -2.0, 0.3]], atol=1e-6
     )
@@ -127,7 +146,7 @@ def test_reset_observation_by_hand():
 
 
 def test_action_to_motion(scene):
-    """SPEC section 2 through the environment: v_cmd = v + 0.5 a, then eq. 4, then the
+    """docs/method.md section 2 through the environment: v_cmd = v + 0.5 a, then eq. 4, then the
     exact arc; the new velocity is v (cos theta, sin theta)."""
     state = scene([[0.0, 0.0], [-2.0, 0.0]], heading=[0.0, 0.0])
     obs, new, *_ = step_env(state, act([2.0, 0.0], [0.0, 2.0]))
@@ -215,7 +234,7 @@ def test_collision_rules_train_vs_evaluation(scene, position, discs, segments, t
         assert bool(info["collided_now"][0]) == hit
         assert bool(terminated[0]) == hit and not truncated[0]
         margin = params.collision_margin
-        assert bool(np.asarray(collision_flags(state, margin, state.active))[0]) == hit
+        assert bool(np.asarray(_collision_flags(state, margin, state.active))[0]) == hit
 
 
 def test_reset_on_collision_truncates_the_others(scene):
@@ -263,19 +282,20 @@ def test_auto_reset_and_final_observation(scene):
     out = to_np(_step(key, state, act([1, 0]), params))
     obs, new, reward, _terminated, truncated, info = out
     assert bool(info["episode_done"])
-    assert_trees_equal(info["final_observation"], raw[0])
-    np.testing.assert_array_equal(reward, raw[2])
+    # step, step_env and reset are separately compiled programs: equal to round-off.
+    assert_trees_close(info["final_observation"], raw[0])
+    np.testing.assert_allclose(reward, raw[2], rtol=1e-6, atol=1e-6)
     np.testing.assert_array_equal(truncated, raw[4])
     reset_obs, reset_state = to_np(_reset(jax.random.split(key)[1], params))
-    assert_trees_equal(new, reset_state)
-    assert_trees_equal(obs, reset_obs)
+    assert_trees_close(new, reset_state)
+    assert_trees_close(obs, reset_obs)
     assert int(new.step) == 0
     # Not done: step equals step_env.
     state = state.replace(step=jnp.int32(0))
     raw = to_np(_step_env(jax.random.split(key)[0], state, act([1, 0]), params))
     out = to_np(_step(key, state, act([1, 0]), params))
-    assert_trees_equal(out[:5], raw[:5])
-    assert_trees_equal(out[5]["final_observation"], raw[0])
+    assert_trees_close(out[:5], raw[:5])
+    assert_trees_close(out[5]["final_observation"], raw[0])
 
 
 # ---------------------------------------------------------------------------------------
@@ -297,13 +317,16 @@ def _rollout(env, params, key, steps):
     return jax.lax.scan(body, (obs, state), jax.random.split(key, steps))[1]
 
 
-_circle_rollout = jax.jit(lambda key: _rollout(_CIRCLE, EnvParams.train(max_steps=12), key, 30))
+_circle_rollout = quick_jit(lambda key: _rollout(_CIRCLE, EnvParams.train(max_steps=12), key, 30))
 
 
 def test_inactive_slots_are_inert():
     position, reward, terminated, truncated, obs, acting = to_np(_circle_rollout(KEY))
-    parked = np.asarray(CircleScenario(num_robots=3, slots=5)(KEY).start)[3:]
-    np.testing.assert_array_equal(position[:, 3:], np.broadcast_to(parked, (30, 2, 2)))
+    parked = np.asarray(quick_jit(CircleScenario(num_robots=3, slots=5))(KEY).start)[3:]
+    # Never moved within the rollout (bit for bit), and parked where the scenario (a
+    # separate program) puts them.
+    np.testing.assert_array_equal(position[:, 3:], np.broadcast_to(position[:1, 3:], (30, 2, 2)))
+    np.testing.assert_allclose(position[0, 3:], parked, rtol=1e-6)
     assert not reward[:, 3:].any() and not terminated[:, 3:].any() and not truncated[:, 3:].any()
     assert not acting[:, 3:].any()
     assert not obs.proprio[:, 3:].any() and not obs.neighbour_mask[:, 3:].any()
@@ -321,26 +344,26 @@ def test_determinism():
 
 def test_vmap_over_environments():
     keys = jax.random.split(jax.random.key(3), 3)
-    actions = jax.random.normal(jax.random.key(4), (3, SLOTS, 2))
+    actions = np.random.default_rng(4).normal(size=(3, SLOTS, 2)).astype(np.float32)
 
-    @jax.jit
+    @quick_jit
     @jax.vmap
     def reset_and_step(key, action):
         obs, state = ENV.reset(key, TRAIN)
         return obs, state, ENV.step(key, state, action, TRAIN)
 
-    obs, state, batched = reset_and_step(keys, actions)
+    obs, state, batched = to_np(reset_and_step(keys, actions))
     assert obs.proprio.shape == (3, SLOTS, 6) and batched[2].shape == (3, SLOTS)
-    for b in range(3):
-        single_obs, single_state = _reset(keys[b], TRAIN)
-        single = _step(keys[b], single_state, actions[b], TRAIN)
+    for b, key in enumerate(keys):
+        single_obs, single_state = _reset(key, TRAIN)
+        single = _step(key, single_state, actions[b], TRAIN)
         pairs = zip(
             jax.tree.leaves(jax.tree.map(lambda x, b=b: x[b], (obs, state, batched))),
             jax.tree.leaves((single_obs, single_state, single)),
             strict=True,
         )
         for got, want in pairs:
-            np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-7)
+            np.testing.assert_allclose(got, np.asarray(want), rtol=1e-6, atol=1e-7)
     assert not np.allclose(batched[1].position[0], batched[1].position[1])
 
 
@@ -351,7 +374,7 @@ def test_params_are_vmappable_leaves(scene):
         EnvParams.train(),
         EnvParams.evaluation(),
     )
-    obs = jax.jit(jax.vmap(ENV.observe, in_axes=(None, 0)))(state, stacked)
+    obs = quick_jit(jax.vmap(ENV.observe, in_axes=(None, 0)))(state, stacked)
     np.testing.assert_allclose(obs.proprio[:, 0, 5], [0.3, 0.4], atol=1e-6)
 
 
@@ -436,22 +459,23 @@ def test_fuzz_no_nan_or_inf(
     [
         CircleScenario(num_robots=4),
         RandomScenario(num_robots=4),
-        CorridorScenario(num_robots=4),
         LayoutScenario(
             [[0.0, 0.0], [2.0, 0.0], [0.0, 2.0], [2.0, 2.0]],
             [[2.0, 2.0], [0.0, 2.0], [2.0, 0.0], [0.0, 0.0]],
             discs=[[1.0, 1.0, 0.2]],
             segments=[[[-1, -1], [3, -1]]],
         ),
+        # Both members from one program: the corridor between its walls (the corridor
+        # path, with no padding) and the circle padded with masked walls.
         MixtureScenario((CircleScenario(num_robots=4), CorridorScenario(num_robots=4))),
     ],
-    ids=["circle", "random", "corridor", "layout", "mixture"],
+    ids=["circle", "random", "layout", "mixture+corridor"],
 )
 def test_every_scenario_resets_and_steps(scenario):
     env = NavigationEnv(scenario)
     params = EnvParams.train(reset_on_collision=False)
 
-    @jax.jit
+    @quick_jit
     def run(key):
         obs, state = env.reset(key, params)
 
@@ -464,22 +488,33 @@ def test_every_scenario_resets_and_steps(scenario):
             obs, state, reward, _, _, info = env.step(k, state, action, params)
             return (obs, state), (reward, state.position, info["episode_done"])
 
-        return obs, state, jax.lax.scan(body, (obs, state), jax.random.split(key, 20))
+        # The scenario's own layout of the same key, for comparison.
+        return (
+            scenario(key),
+            obs,
+            state,
+            jax.lax.scan(body, (obs, state), jax.random.split(key, 20)),
+        )
 
-    key = jax.random.key(11)
-    obs, state, ((last_obs, last_state), (reward, position, done)) = to_np(run(key))
-    layout = to_np(scenario(key))
-    np.testing.assert_allclose(state.position, layout.start)
-    np.testing.assert_allclose(state.goal, layout.goal)
-    np.testing.assert_allclose(state.segment, layout.segment)
-    assert not done.any() and int(last_state.step) == 20
-    for leaf in jax.tree.leaves((obs, last_obs, reward, position)):
-        if np.issubdtype(leaf.dtype, np.floating):
-            assert np.all(np.isfinite(leaf))
-    # Driving toward the goals (after turning in) brings every robot closer to its goal.
-    before = np.linalg.norm(layout.goal - layout.start, axis=-1)
-    after = np.linalg.norm(layout.goal - position[-1], axis=-1)
-    assert np.all(after < before - 0.05)
+    members = set()
+    for i in range(8):
+        key = jax.random.key(11 + i)
+        layout, obs, state, ((last_obs, last_state), (reward, position, done)) = to_np(run(key))
+        np.testing.assert_allclose(state.position, layout.start)
+        np.testing.assert_allclose(state.goal, layout.goal)
+        np.testing.assert_allclose(state.segment, layout.segment)
+        assert not done.any() and int(last_state.step) == 20
+        for leaf in jax.tree.leaves((obs, last_obs, reward, position)):
+            if np.issubdtype(leaf.dtype, np.floating):
+                assert np.all(np.isfinite(leaf))
+        # Driving toward the goals (after turning in) brings every robot closer to its goal.
+        before = np.linalg.norm(layout.goal - layout.start, axis=-1)
+        after = np.linalg.norm(layout.goal - position[-1], axis=-1)
+        assert np.all(after < before - 0.05)
+        members.add(bool(layout.segment_mask.any()))
+        if not isinstance(scenario, MixtureScenario) or len(members) == 2:
+            break
+    assert len(members) == 1 + isinstance(scenario, MixtureScenario)  # mixture: both drawn
 
 
 # ---------------------------------------------------------------------------------------
@@ -538,6 +573,8 @@ def test_bad_params_raise(field, value, words):
 def test_bad_env_construction():
     with pytest.raises(ConfigError, match=r"NavigationEnv\.kappa"):
         NavigationEnv(CircleScenario(num_robots=2), kappa=0)
+    with pytest.raises(ConfigError, match=r"NavigationEnv\.check_actions"):
+        NavigationEnv(CircleScenario(num_robots=2), check_actions=1)
     with pytest.raises(ConfigError, match="EnvParams"):
         ENV.check_params({"dt": 0.1})
     ENV.check_params(TRAIN)
@@ -563,3 +600,72 @@ def test_remove_collided_takes_wrecks_out_of_the_world(scene):
     assert not info["collided_now"][2]
     *_, info = step_env(wreck, params=keep)
     assert info["collided_now"][2]
+
+
+# ---------------------------------------------------------------------------------------
+# Non-finite actions
+# ---------------------------------------------------------------------------------------
+NON_FINITE = [
+    [math.nan, math.nan],
+    [math.nan, 0.0],
+    [0.0, math.inf],
+    [-math.inf, 1.0],
+]
+
+
+@pytest.mark.parametrize("bad", NON_FINITE, ids=["nan", "nan-x", "inf-y", "-inf-x"])
+def test_non_finite_action_is_a_zero_command_without_reward_bonus(scene, bad):
+    """Unchecked mode: the robot is commanded zero velocity (it stands still) and its
+    reward carries no bonus, here ``-b |v_des|`` in free space, never the +0.3 maximum."""
+    state = scene(
+        [[0.0, 0.0], [-2.0, 2.0]],
+        goal=[[5.0, 0.0], [-2.0, 6.0]],
+        velocity=[[0.5, 0.0], [0.0, 0.5]],
+        heading=[0.0, math.pi / 2],
+    )
+    obs, new, reward, terminated, truncated, info = step_env(state, act(bad, [0.0, 1.0]))
+    for leaf in jax.tree.leaves((obs, new, reward)):
+        if np.issubdtype(leaf.dtype, np.floating):
+            assert np.all(np.isfinite(leaf))
+    np.testing.assert_array_equal(new.command[0], 0.0)
+    np.testing.assert_allclose(new.position[0], [0.0, 0.0], atol=1e-7)  # stood still
+    np.testing.assert_array_equal(new.velocity[0], 0.0)
+    assert info["speed"][0] == 0.0 and info["acting"][0]
+    assert not terminated[0] and not truncated[0]
+    assert reward[0] == pytest.approx(-TRAIN.reward.velocity_weight * TRAIN.desired_speed)
+    # A finite zero command in the same place keeps its bonus: the penalty is the bonus.
+    _, _, finite_reward, *_ = step_env(state, act([-1.0, 0.0], [0.0, 1.0]))
+    assert finite_reward[0] == pytest.approx(reward[0] + TRAIN.reward.free_base)
+    # The other robot's step is untouched (same program, its inputs unchanged).
+    assert reward[1] == finite_reward[1]
+
+
+def test_non_finite_action_of_idle_robot_is_ignored(scene):
+    state = scene([[0.0, 0.0], [2.0, 0.0]], goal=[[5.0, 0.0], [2.0, 0.0]], arrived=[False, True])
+    _, new, reward, *_ = step_env(state, act([1.0, 0.0], [math.nan, math.nan]))
+    assert reward[1] == 0.0 and np.all(np.isfinite(new.command))
+
+
+def test_checked_mode_reports_non_finite_actions(scene):
+    """Checked mode: a moving robot's non-finite action is a checkify error naming the
+    robot, under jit and vmap; finite actions and idle robots' actions pass."""
+    checked = NavigationEnv(_SCENARIO, check_actions=True)
+    checked_step = quick_jit(checkify.checkify(jax.vmap(checked.step, in_axes=(None, 0, 0, None))))
+    state = scene([[0.0, 0.0], [2.0, 0.0]], goal=[[5.0, 0.0], [2.0, 5.0]])
+    idle = state.replace(arrived=jnp.asarray([False, True, False, False]))
+    states = jax.tree.map(lambda a, b: jnp.stack([a, b]), state, idle)
+    nan_1 = act([1.0, 0.0], [math.nan, 0.0])
+    ok = jnp.stack([act([1.0, 0.0]), nan_1])  # env 1: the NaN robot has arrived
+    error, (_, _, reward, *_) = checked_step(KEY, states, ok, TRAIN)
+    assert error.get() is None
+    # Same values as the unchecked environment (different programs: round-off).
+    _, _, plain, *_ = _step(KEY, state, act([1.0, 0.0]), TRAIN)
+    np.testing.assert_allclose(reward[0], plain, rtol=1e-6, atol=1e-6)
+    error, _ = checked_step(KEY, states, jnp.stack([nan_1, ok[0]]), TRAIN)
+    assert "robot 1 got a non-finite action" in error.get()
+    with pytest.raises(Exception, match="non-finite action"):
+        error.throw()
+    # Called eagerly (no checkify), checked mode raises at once.
+    with pytest.raises(Exception, match="robot 1 got a non-finite action"):
+        checked.step_env(KEY, state, nan_1, TRAIN)
+    assert "check_actions=True" in repr(checked)

@@ -154,7 +154,9 @@ def test_inverse_collision_time():
 # ---------------------------------------------------------------------------------------
 @given(point, st.floats(0.05, 1.0))
 def test_disc_cone_matches_trig(rel, radius):
-    rel = np.asarray(rel, np.float64)
+    # The float64 reference sees the same (float32-rounded) inputs as the kernel.
+    rel = np.asarray(rel, np.float32).astype(np.float64)
+    radius = float(np.float32(radius))
     dist = np.hypot(*rel)
     left, right = (np.asarray(x, np.float64) for x in _disc_cone(f32(rel), f32(radius)))
     np.testing.assert_allclose(np.linalg.norm(left), 1.0, atol=1e-5)
@@ -162,9 +164,13 @@ def test_disc_cone_matches_trig(rel, radius):
     if dist < 1e-3:
         return  # coincident centres: tested separately
     phi = math.atan2(rel[1], rel[0])
-    alpha = math.asin(radius / max(dist, radius))
-    np.testing.assert_allclose(left, unit_at(phi + alpha), atol=2e-4)
-    np.testing.assert_allclose(right, unit_at(phi - alpha), atol=2e-4)
+    ratio = radius / max(dist, radius)
+    alpha = math.asin(ratio)
+    # asin is ill-conditioned at 1 (touching discs): a float32 rounding of the ratio
+    # there moves the half-angle by ~sqrt(2 * 1.2e-7) = 5e-4.
+    atol = 2e-4 if ratio < 1 - 1e-4 else 1e-3
+    np.testing.assert_allclose(left, unit_at(phi + alpha), atol=atol)
+    np.testing.assert_allclose(right, unit_at(phi - alpha), atol=atol)
     # Left is counter-clockwise of right (or the half-plane's two opposite rays).
     assert right[0] * left[1] - right[1] * left[0] >= -1e-6
 
@@ -397,7 +403,7 @@ def test_clip_segment_cases():
 
 def ref_segment_cone(p, a, b, radius):
     """Left/right rays from numpy trig: the CCW endpoint is left; each ray widened outward
-    by ``asin(radius / distance)`` (SPEC section 3)."""
+    by ``asin(radius / distance)`` (docs/method.md section 3)."""
     ang_a, ang_b = (math.atan2(*(q - p)[::-1]) for q in (a, b))
     b_is_left = angle_diff(ang_b, ang_a) > 0
     (ang_l, q_l), (ang_r, q_r) = ((ang_b, b), (ang_a, a)) if b_is_left else ((ang_a, a), (ang_b, b))
@@ -464,7 +470,7 @@ def _finite_sum(x):
 
 
 def _all_finite(tree):
-    return all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree.leaves(tree))
+    return all(np.all(np.isfinite(np.asarray(leaf))) for leaf in jax.tree.leaves(tree))
 
 
 _ZERO = f32([0.0, 0.0])
@@ -478,17 +484,22 @@ _DEGENERATE_DISC = [
 ]
 
 
+@jax.jit
+def _disc_grads(p, v, r):
+    """The three gradients of the disc test, one compiled program for every case."""
+    return (
+        jax.grad(lambda *a: _finite_sum(geo.disc_collision_time(*a)), argnums=(0, 1, 2))(p, v, r),
+        jax.grad(lambda p, r: jnp.sum(jnp.stack(geo.disc_cone(p, r))), argnums=(0, 1))(p, r),
+        jax.grad(lambda v, p, r: jnp.sum(_disc_in_cone(v, _ZERO, p, r) * v), argnums=(0, 1, 2))(
+            v, p, r
+        ),
+    )
+
+
 @pytest.mark.parametrize("args", _DEGENERATE_DISC)
 def test_disc_gradients_finite(args):
-    p, v, r = args
-    g = jax.grad(lambda *a: _finite_sum(geo.disc_collision_time(*a)), argnums=(0, 1, 2))(p, v, r)
-    assert _all_finite(g)
-    g = jax.grad(lambda p, r: jnp.sum(jnp.stack(geo.disc_cone(p, r))), argnums=(0, 1))(p, r)
-    assert _all_finite(g)
-    g = jax.grad(lambda v, p, r: jnp.sum(_disc_in_cone(v, _ZERO, p, r) * v), argnums=(0, 1, 2))(
-        v, p, r
-    )
-    assert _all_finite(g)
+    for g in _disc_grads(*args):
+        assert _all_finite(g)
 
 
 _DEGENERATE_SEGMENT = [
@@ -502,26 +513,29 @@ _DEGENERATE_SEGMENT = [
 ]
 
 
+@jax.jit
+def _segment_grads(p, v, a, b, r):
+    """The segment test's gradients and its cone, one compiled program for every case."""
+    return (
+        jax.grad(lambda *x: _finite_sum(geo.segment_collision_time(*x)), argnums=(0, 1, 2, 3, 4))(
+            p, v, a, b, r
+        ),
+        jax.grad(lambda *x: geo.point_segment_distance(*x), argnums=(0, 1, 2))(p, a, b),
+        jax.grad(lambda *x: jnp.sum(jnp.stack(geo.segment_cone(*x))), argnums=(0, 1, 2, 3))(
+            p, a, b, r
+        ),
+        jax.grad(
+            lambda *x: jnp.sum(jnp.stack(geo.clip_segment_to_disc(*x)[:2])), argnums=(0, 1, 2, 3)
+        )(a, b, p, r),
+        geo.segment_cone(p, a, b, r),
+    )
+
+
 @pytest.mark.parametrize("args", _DEGENERATE_SEGMENT)
 def test_segment_gradients_finite(args):
     p, v, a, b = args
-    r = f32(0.3)
-    g = jax.grad(lambda *x: _finite_sum(geo.segment_collision_time(*x)), argnums=(0, 1, 2, 3, 4))(
-        p, v, a, b, r
-    )
-    assert _all_finite(g)
-    g = jax.grad(lambda *x: geo.point_segment_distance(*x), argnums=(0, 1, 2))(p, a, b)
-    assert _all_finite(g)
-    g = jax.grad(lambda *x: jnp.sum(jnp.stack(geo.segment_cone(*x))), argnums=(0, 1, 2, 3))(
-        p, a, b, r
-    )
-    assert _all_finite(g)
-    g = jax.grad(
-        lambda *x: jnp.sum(jnp.stack(geo.clip_segment_to_disc(*x)[:2])), argnums=(0, 1, 2, 3)
-    )(a, b, p, r)
-    assert _all_finite(g)
-    left, right = geo.segment_cone(p, a, b, r)
-    assert _all_finite((left, right))
+    for g in _segment_grads(p, v, a, b, f32(0.3)):
+        assert _all_finite(g)
 
 
 def test_norm_unit_wrap_gradients_finite_at_zero():

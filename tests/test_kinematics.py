@@ -1,5 +1,5 @@
 """Unicycle kinematics against closed-form arcs, ODE sub-stepping and hand-computed
-cases of SPEC section 2."""
+cases of docs/method.md section 2."""
 
 from __future__ import annotations
 

@@ -1,10 +1,11 @@
-"""The BiGRU actor-critic (SPEC section 5) against independent references: a plain-numpy
+"""The BiGRU actor-critic (docs/method.md section 5) against independent references: a plain-numpy
 GRU from PyTorch's equations, masking invariance, the authors' parameter count, encoder
 sharing, parameter labels, the Gaussian log-density and entropy in closed form, and config
 validation."""
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -26,8 +27,13 @@ from rvojax.networks import (
     param_labels,
 )
 
+# These programs run for milliseconds: compile them without LLVM's optimisation passes
+# (the same XLA graph, about half the compile time).
+quick_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
+
 K, F, H = 5, 8, 7  # neighbour slots, features, GRU hidden size of the small tests
 TINY = NetworkConfig(gru_hidden=8, actor_hidden=(16,), critic_hidden=(16, 8))
+B = 9  # batch of the actor-critic tests: one compiled program of each function serves all
 
 
 # ------------------------------------------------------------------ numpy reference GRU
@@ -76,12 +82,12 @@ def gru():
     """GRU parameters and jitted forward/backward applications."""
     module_f, module_b = MaskedGRU(H), MaskedGRU(H, reverse=True)
     x0, m0 = jnp.zeros((1, K, F)), jnp.ones((1, K), bool)
-    params = module_f.init(jax.random.key(3), x0, m0)
+    params = quick_jit(module_f.init)(jax.random.key(3), x0, m0)
     # Both directions have the same parameter layout, so one set drives both.
     return (
         params,
-        jax.jit(lambda p, x, m: module_f.apply(p, x, m)),
-        jax.jit(lambda p, x, m: module_b.apply(p, x, m)),
+        quick_jit(lambda p, x, m: module_f.apply(p, x, m)),
+        quick_jit(lambda p, x, m: module_b.apply(p, x, m)),
     )
 
 
@@ -173,36 +179,57 @@ def _observation(rng, batch, count=None):
     return Observation(jnp.asarray(proprio), jnp.asarray(neighbours), jnp.asarray(mask))
 
 
+SEPARATE = NetworkConfig(
+    gru_hidden=8, actor_hidden=(16,), critic_hidden=(16, 8), shared_encoder=False
+)
+
+
 @pytest.fixture(scope="module")
-def tiny():
+def initial():
+    """``(fresh, moved, separate)``: fresh TINY parameters, the same moved off their
+    initial values, and fresh parameters of TINY's separate-encoder twin, from one
+    compiled program."""
+
+    @quick_jit
+    def build(key):
+        fresh = init_params(TINY, key, K)
+        # Move every parameter off its initial value so no head is degenerate (the
+        # actor's output layer starts at scale 0.01, LayerNorm at identity).
+        leaves, tree = jax.tree.flatten(fresh)
+        keys = jax.random.split(jax.random.key(1), len(leaves))
+        noisy = [x + 0.3 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys, strict=True)]
+        return fresh, jax.tree.unflatten(tree, noisy), init_params(SEPARATE, key, K)
+
+    return build(jax.random.key(0))
+
+
+@pytest.fixture(scope="module")
+def tiny(initial):
     network = ActorCritic(TINY)
-    params = init_params(TINY, jax.random.key(0), K)
-    # Move every parameter off its initial value so no head is degenerate (the actor's
-    # output layer starts at scale 0.01, LayerNorm at identity).
-    leaves, tree = jax.tree.flatten(params)
-    keys = jax.random.split(jax.random.key(1), len(leaves))
-    leaves = [x + 0.3 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys, strict=True)]
-    params = jax.tree.unflatten(tree, leaves)
-    apply = jax.jit(network.apply)
-    mean_only = jax.jit(lambda p, o: network.apply(p, o, method=ActorCritic.action_mean))
+    params = initial[1]
+    apply = quick_jit(network.apply)
+    mean_only = quick_jit(lambda p, o: network.apply(p, o, method=ActorCritic.action_mean))
     return network, params, apply, mean_only
 
 
-def test_output_shapes_and_squashing(tiny):
+def test_output_shapes_and_squashing(tiny, initial):
     _, params, apply, mean_only = tiny
-    obs = _observation(np.random.default_rng(0), 9)
+    obs = _observation(np.random.default_rng(0), B)
     mean, log_std, value = apply(params, obs)
-    assert mean.shape == (9, 2) and log_std.shape == (2,) and value.shape == (9,)
+    assert mean.shape == (B, 2) and log_std.shape == (2,) and value.shape == (B,)
     assert np.all(np.abs(np.asarray(mean)) < 1.0)
-    np.testing.assert_array_equal(np.asarray(mean_only(params, obs)), np.asarray(mean))
-    fresh = init_params(TINY, jax.random.key(5), K)
+    # action_mean and __call__ are two compiled programs: equal to float32 round-off.
+    np.testing.assert_allclose(
+        np.asarray(mean_only(params, obs)), np.asarray(mean), rtol=1e-6, atol=1e-7
+    )
+    fresh = initial[0]
     np.testing.assert_array_equal(np.asarray(fresh["params"]["log_std"]), [-1.0, -1.0])
 
 
 def test_encoder_matches_numpy(tiny):
     """Summed final states of both directions, concatenated with proprio, LayerNorm."""
     _, params, apply, _ = tiny
-    obs = _observation(np.random.default_rng(1), 5)
+    obs = _observation(np.random.default_rng(1), B)
     p = params["params"]["encoder"]
     fwd = numpy_gru(p["forward_gru"], obs.neighbours, obs.neighbour_mask)
     bwd = numpy_gru(p["backward_gru"], obs.neighbours, obs.neighbour_mask, reverse=True)
@@ -259,7 +286,7 @@ def test_masking_invariance_non_finite_garbage_and_gradients(tiny):
     """NaN/inf in masked slots never reach the outputs; finite garbage does not change
     the gradient either (the loss PPO differentiates)."""
     network, params, apply, _ = tiny
-    obs = _observation(np.random.default_rng(2), 8, count=2)
+    obs = _observation(np.random.default_rng(2), B, count=2)
     for bad in (np.nan, np.inf, -np.inf):
         neighbours = np.asarray(obs.neighbours).copy()
         neighbours[:, : K - 2] = bad
@@ -273,7 +300,7 @@ def test_masking_invariance_non_finite_garbage_and_gradients(tiny):
 
     neighbours = np.asarray(obs.neighbours).copy()
     neighbours[:, : K - 2] = 123.0
-    grad = jax.jit(jax.grad(loss))
+    grad = quick_jit(jax.grad(loss))
     g_clean = grad(params, obs)
     g_dirty = grad(params, obs.replace(neighbours=jnp.asarray(neighbours)))
     for a, b in zip(jax.tree.leaves(g_clean), jax.tree.leaves(g_dirty), strict=True):
@@ -283,7 +310,7 @@ def test_masking_invariance_non_finite_garbage_and_gradients(tiny):
 def test_all_masked_is_finite_and_sees_only_proprio(tiny):
     _, params, apply, _ = tiny
     rng = np.random.default_rng(3)
-    obs = _observation(rng, 4, count=0)
+    obs = _observation(rng, B, count=0)
     mean, log_std, value = apply(params, obs)
     for x in (mean, log_std, value):
         assert np.all(np.isfinite(np.asarray(x)))
@@ -300,12 +327,12 @@ def test_all_masked_is_finite_and_sees_only_proprio(tiny):
 def test_batch_axes_are_independent(tiny):
     """``(B, N, ...)`` inputs give the same result as each row alone."""
     _, params, apply, _ = tiny
-    obs = _observation(np.random.default_rng(4), 6)
-    stacked = jax.tree.map(lambda x: x.reshape((2, 3, *x.shape[1:])), obs)
+    obs = _observation(np.random.default_rng(4), B)
+    stacked = jax.tree.map(lambda x: x.reshape((3, 3, *x.shape[1:])), obs)
     mean, _, value = apply(params, stacked)
     mean_flat, _, value_flat = apply(params, obs)
-    np.testing.assert_allclose(np.asarray(mean).reshape(6, 2), mean_flat, rtol=1e-6, atol=1e-7)
-    np.testing.assert_allclose(np.asarray(value).reshape(6), value_flat, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(mean).reshape(B, 2), mean_flat, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(value).reshape(B), value_flat, rtol=1e-6, atol=1e-7)
 
 
 # ------------------------------------------------------------------ sizes and structure
@@ -354,46 +381,51 @@ def test_small_parameter_count(shared):
     assert jax.tree.map(lambda x: x.shape, params) == jax.tree.map(lambda x: x.shape, params5)
 
 
-def test_shared_and_separate_encoders():
-    rng = np.random.default_rng(5)
-    obs = _observation(rng, 4)
-    shared_cfg = NetworkConfig(gru_hidden=8, actor_hidden=(8,), critic_hidden=(8,))
-    separate_cfg = NetworkConfig(
-        gru_hidden=8, actor_hidden=(8,), critic_hidden=(8,), shared_encoder=False
-    )
-    shared = init_params(shared_cfg, jax.random.key(0), K)["params"]
-    separate = init_params(separate_cfg, jax.random.key(0), K)["params"]
+def test_shared_and_separate_encoders(tiny, initial):
+    """The shared layout is the ``tiny`` network (its compiled programs); the separate
+    one the same sizes with an encoder per head."""
+    _, shared_params, shared_apply, shared_mean = tiny
+    obs = _observation(np.random.default_rng(5), B)
+    separate_net = ActorCritic(SEPARATE)
+    separate_apply = quick_jit(separate_net.apply)
+    separate_mean = quick_jit(lambda p, o: separate_net.apply(p, o, method=ActorCritic.action_mean))
+    assert TINY.shared_encoder
+    shared = shared_params["params"]
+    separate = initial[2]["params"]
     assert set(shared) == {"encoder", "actor", "critic", "log_std"}
     assert set(separate) == {"actor_encoder", "critic_encoder", "actor", "critic", "log_std"}
 
     def bump(params, top):
         params = dict(params)
-        params[top] = jax.tree.map(lambda x: x + 0.5, params[top])
+        params[top] = jax.tree.map(lambda x: np.asarray(x) + np.float32(0.5), params[top])
         return {"params": params}
 
-    def outputs(config, params):
-        mean, _, value = ActorCritic(config).apply(params, obs)
+    def outputs(apply, params):
+        mean, _, value = apply(params, obs)
         return np.asarray(mean), np.asarray(value)
 
-    m0, v0 = outputs(separate_cfg, {"params": separate})
-    m1, v1 = outputs(separate_cfg, bump(separate, "critic_encoder"))
+    m0, v0 = outputs(separate_apply, {"params": separate})
+    m1, v1 = outputs(separate_apply, bump(separate, "critic_encoder"))
+    # Same program, and the bumped parameters are never read: bit for bit.
     np.testing.assert_array_equal(m1, m0)  # the actor never reads the critic's encoder
     assert not np.allclose(v1, v0)
-    m2, v2 = outputs(separate_cfg, bump(separate, "actor_encoder"))
+    m2, v2 = outputs(separate_apply, bump(separate, "actor_encoder"))
     np.testing.assert_array_equal(v2, v0)
     assert not np.allclose(m2, m0)
-    s0, w0 = outputs(shared_cfg, {"params": shared})
-    s1, w1 = outputs(shared_cfg, bump(shared, "encoder"))
+    s0, w0 = outputs(shared_apply, {"params": shared})
+    s1, w1 = outputs(shared_apply, bump(shared, "encoder"))
     assert not np.allclose(s1, s0) and not np.allclose(w1, w0)  # one encoder feeds both
     # action_mean reads the actor's encoder in both layouts.
-    for config, params in (
-        (separate_cfg, bump(separate, "critic_encoder")),
-        (shared_cfg, {"params": shared}),
+    for mean_only, apply, params in (
+        (separate_mean, separate_apply, bump(separate, "critic_encoder")),
+        (shared_mean, shared_apply, {"params": shared}),
     ):
-        net = ActorCritic(config)
-        np.testing.assert_array_equal(
-            np.asarray(net.apply(params, obs, method=ActorCritic.action_mean)),
-            np.asarray(net.apply(params, obs)[0]),
+        # Two code paths (action_mean vs __call__): equal to float32 round-off.
+        np.testing.assert_allclose(
+            np.asarray(mean_only(params, obs)),
+            np.asarray(apply(params, obs)[0]),
+            rtol=1e-6,
+            atol=1e-7,
         )
 
 
@@ -402,7 +434,8 @@ def test_param_labels(shared):
     config = NetworkConfig(
         gru_hidden=4, actor_hidden=(4,), critic_hidden=(4,), shared_encoder=shared
     )
-    params = init_params(config, jax.random.key(0), 3)
+    # Labels and sizes need the structure only: abstract parameters, nothing compiled.
+    params = jax.eval_shape(lambda: init_params(config, jax.random.key(0), 3))
     labels = param_labels(params)
     assert jax.tree.structure(labels) == jax.tree.structure(params)
     expected = {
@@ -470,24 +503,39 @@ def test_gaussian_log_prob_and_entropy_closed_form():
         ("actor_hidden", (16.0,)),
         ("critic_hidden", 16),
         ("critic_hidden", ("a",)),
+        ("actor_hidden", (10**9,)),  # --set network.actor_hidden=[1e9]
+        ("critic_hidden", (16, 4097)),
+        ("actor_hidden", (True,)),
+        ("actor_hidden", (8,) * 17),
         ("activation", "sigmoid"),
         ("log_std_init", 5.0),
         ("log_std_init", float("nan")),
     ],
 )
 def test_network_config_validation(field, value):
-    with pytest.raises(ConfigError, match=field):
+    with pytest.raises(ConfigError, match=rf"NetworkConfig\.{field}"):
         NetworkConfig(**{field: value})
+
+
+def test_network_config_width_bound_names_the_layer():
+    with pytest.raises(ConfigError, match=r"NetworkConfig\.critic_hidden\[1\] = 4097 .*4096"):
+        NetworkConfig(critic_hidden=(16, 4097))
+    assert NetworkConfig(actor_hidden=(4096,) * 16).actor_hidden == (4096,) * 16
 
 
 def test_network_config_accepts_lists_and_activations():
     config = NetworkConfig(actor_hidden=[8, 8], critic_hidden=[4])
     assert config.actor_hidden == (8, 8) and config.critic_hidden == (4,)
     hash(config)  # frozen and hashable: usable as a static jit argument
-    for activation in ("relu", "tanh", "elu", "gelu"):
-        cfg = NetworkConfig(
-            gru_hidden=4, actor_hidden=(4,), critic_hidden=(4,), activation=activation
-        )
-        params = init_params(cfg, jax.random.key(0), 2)
-        obs = _observation(np.random.default_rng(7), 2)
-        assert all(np.all(np.isfinite(np.asarray(x))) for x in ActorCritic(cfg).apply(params, obs))
+    configs = [
+        NetworkConfig(gru_hidden=4, actor_hidden=(4,), critic_hidden=(4,), activation=activation)
+        for activation in ("relu", "tanh", "elu", "gelu")
+    ]
+
+    @quick_jit
+    def outputs(key, obs):  # every activation's init and forward pass in one program
+        return [ActorCritic(cfg).apply(init_params(cfg, key, 2), obs) for cfg in configs]
+
+    obs = _observation(np.random.default_rng(7), 2)
+    for cfg, out in zip(configs, outputs(jax.random.key(0), obs), strict=True):
+        assert all(np.all(np.isfinite(np.asarray(x))) for x in out), cfg.activation

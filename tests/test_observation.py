@@ -1,8 +1,9 @@
-"""Observation (SPEC section 3) on hand-built scenes, and the neighbour selection against
+"""Observation (docs/method.md section 3) on hand-built scenes, and the neighbour selection against
 a plain ``sorted`` reference over random scenes."""
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -13,7 +14,11 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from rvojax import CircleScenario, EnvParams, NavigationEnv
-from rvojax.observation import desired_velocity
+from rvojax.observation import Scene, build_observation, desired_velocity, neighbour_terms
+
+# These programs run for milliseconds: compile them without LLVM's optimisation passes
+# (the same XLA graph, about half the compile time).
+quick_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
 
 SLOTS, SEGS, DISCS = 6, 2, 2
 TRAIN = EnvParams.train()
@@ -21,12 +26,12 @@ EVAL = EnvParams.evaluation()
 
 _ENV5 = NavigationEnv(CircleScenario(num_robots=2), kappa=5)
 _ENV3 = NavigationEnv(CircleScenario(num_robots=2), kappa=3)
-_observe5 = jax.jit(_ENV5.observe)
-_observe3 = jax.jit(_ENV3.observe)
+_observe5 = quick_jit(_ENV5.observe)
+_observe3 = quick_jit(_ENV3.observe)
 
 
 # The environment's own state-to-arrays call (what step_env and the observation use).
-_terms = jax.jit(_ENV5.neighbour_terms)
+_terms = quick_jit(_ENV5.neighbour_terms)
 
 
 @pytest.fixture(scope="module")
@@ -249,11 +254,51 @@ def test_desired_velocity_directly():
     np.testing.assert_allclose(v, [[0.0, -1.5], [0.0, 0.0], [0.0, 0.0]], atol=1e-6)
 
 
+def test_kernels_take_a_scene_and_params(scene):
+    """The kernels read a :class:`Scene` pytree and any object with the observation
+    constants (``EnvParams`` here); ``jax.vmap`` batches scenes."""
+    state = scene(
+        [[0.0, 0.0], [2.0, 0.0]],
+        velocity=[[1.0, 0.0], [-1.0, 0.0]],
+        command=[[1.0, 0.0], [-1.0, 0.0]],
+        discs=[[0.0, 2.0, 0.5]],
+    )
+    pair = state.scene(TRAIN)
+    assert isinstance(pair, Scene)
+    batched = jax.tree.map(lambda x: jnp.stack([x, x]), pair)
+    obs = quick_jit(jax.vmap(lambda s: build_observation(s, TRAIN, kappa=5)))(batched)
+    terms = quick_jit(jax.vmap(lambda s: neighbour_terms(s, TRAIN)))(batched)
+    via_env = observe(state)
+    # The environment's own (separately compiled) call: equal to float32 round-off.
+    for got, want in zip(jax.tree.leaves(obs), jax.tree.leaves(via_env), strict=True):
+        np.testing.assert_allclose(np.asarray(got)[1], want, rtol=1e-6, atol=1e-7)
+    assert terms.features.shape == (2, SLOTS, SLOTS + DISCS + SEGS, 8)
+
+
+def test_kernels_do_not_import_the_environment():
+    """Layering: env.py builds on observation.py and reward.py, never the reverse."""
+    import ast
+    import pathlib
+
+    import rvojax
+
+    root = pathlib.Path(rvojax.__file__).parent
+    for name in ("observation.py", "reward.py", "geometry.py", "kinematics.py"):
+        tree = ast.parse((root / name).read_text())
+        imported = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                imported |= {alias.name for alias in node.names}
+            elif isinstance(node, ast.ImportFrom):
+                imported |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+        assert "rvojax.env" not in imported and "rvojax.ppo" not in imported, name
+
+
 # ---------------------------------------------------------------------------------------
 # Random scenes: per-candidate vectors vs a numpy reference, selection vs ``sorted``
 # ---------------------------------------------------------------------------------------
 def ref_robot_vector(pi, vi, ci, pj, vj, rj, static, rc=0.3, horizon=5.0):
-    """SPEC section 3 for a disc neighbour, float64; returns (vector, ambiguous)."""
+    """docs/method.md section 3 for a disc neighbour, float64; returns (vector, ambiguous)."""
     rel = pj - pi
     dist = math.hypot(*rel)
     big_r = rc + rj

@@ -1,4 +1,4 @@
-"""PPO (SPEC section 6) against independent references: GAE as an explicit forward sum,
+"""PPO (docs/method.md section 6) against independent references: GAE as an explicit forward sum,
 the losses in numpy, KL early stopping in both update modes, per-group learning rates,
 whole runs (jit, vmap over seeds, determinism), config validation, and a small learning
 test (two robots swap places)."""
@@ -6,6 +6,7 @@ test (two robots swap places)."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -15,7 +16,10 @@ import pytest
 from rvojax import CircleScenario, ConfigError, EnvParams, NavigationEnv, Observation
 from rvojax.networks import ActorCritic, NetworkConfig, init_params, param_labels
 from rvojax.ppo import (
+    UPDATE_RULES,
     Batch,
+    JointUpdate,
+    PaperUpdate,
     PPOConfig,
     Transition,
     compute_gae,
@@ -24,15 +28,20 @@ from rvojax.ppo import (
     learning_rate_factor,
     make_batch,
     make_iteration,
-    make_optimizers,
     make_train,
     ppo_losses,
     update,
+    update_rule,
 )
 
 KAPPA = 2
 TINY = NetworkConfig(gru_hidden=8, actor_hidden=(16,), critic_hidden=(16,))
 NETWORK = ActorCritic(TINY)
+
+# These programs run for milliseconds: compile them without LLVM's optimisation passes
+# (the same XLA graph, about half the compile time). The learning test trains with the
+# default: its run is long enough for the optimised code to pay.
+quick_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
 
 
 # Programs rebuilt from scratch (determinism, resume) are compiled once per module.
@@ -140,8 +149,8 @@ def _observation(rng, shape):
 
 @pytest.fixture(scope="module")
 def learner():
-    params = jax.jit(init_params, static_argnums=(0, 2))(TINY, jax.random.key(0), KAPPA)
-    apply = jax.jit(NETWORK.apply)
+    params = quick_jit(init_params, static_argnums=(0, 2))(TINY, jax.random.key(0), KAPPA)
+    apply = quick_jit(NETWORK.apply)
     return params, apply
 
 
@@ -196,7 +205,8 @@ def reference_losses(params, apply, batch, config):
 def losses_fns():
     configs = {norm: PPOConfig(normalize_advantages=norm, clip_eps=0.15) for norm in (True, False)}
     return {
-        norm: jax.jit(lambda p, b, c=c: ppo_losses(NETWORK, p, b, c)) for norm, c in configs.items()
+        norm: quick_jit(lambda p, b, c=c: ppo_losses(NETWORK, p, b, c))
+        for norm, c in configs.items()
     }, configs
 
 
@@ -296,7 +306,9 @@ def test_make_batch_bootstraps_and_flattens(learner):
     last_value = np.asarray(apply(params, last_obs)[2])
     for bootstrap in (True, False):
         config = PPOConfig(bootstrap_truncation=bootstrap, gamma=0.95, gae_lambda=0.9)
-        batch = make_batch(NETWORK, params, transitions, last_obs, config)
+        batch = quick_jit(lambda p, t, o, c=config: make_batch(NETWORK, p, t, o, c))(
+            params, transitions, last_obs
+        )
         if bootstrap:
             want_adv, want_ret = reference_gae(
                 data["reward"], data["value"], data["terminated"], data["truncated"],
@@ -313,6 +325,7 @@ def test_make_batch_bootstraps_and_flattens(learner):
         np.testing.assert_allclose(
             np.asarray(batch.target), want_ret.reshape(-1), rtol=1e-4, atol=1e-5
         )
+        # Flattening copies values without arithmetic: exact.
         np.testing.assert_array_equal(
             np.asarray(batch.weight), acting.reshape(-1).astype(np.float32)
         )
@@ -330,8 +343,9 @@ def test_make_batch_bootstraps_and_flattens(learner):
 
 
 def _jit_update(config, params):
-    optimizers = make_optimizers(config, params)
-    return jax.jit(lambda ts, b, k: update(NETWORK, config, optimizers, ts, b, k))
+    del params  # the update rule's optimisers need no parameters
+    rule = update_rule(NETWORK, config)
+    return quick_jit(lambda ts, b, k: update(rule, ts, b, k))
 
 
 def _leaves_by_group(params):
@@ -393,8 +407,10 @@ def test_skipping_idle_minibatches_changes_nothing_when_every_sample_acts(learne
         config = PPOConfig(epochs=2, minibatches=4, target_kl=None, skip_idle_minibatches=skip)
         state = init_train_state(config, params)
         results.append(_jit_update(config, params)(state, batch, jax.random.key(3))[0].params)
+    # Two differently compiled programs: equal up to float reassociation (XLA may fuse
+    # the two variants differently on another CPU), not bit for bit.
     for a, b in zip(jax.tree.leaves(results[0]), jax.tree.leaves(results[1]), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
 
 
 def test_skipping_idle_minibatches_steps_on_the_acting_samples_only(learner):
@@ -411,8 +427,11 @@ def test_skipping_idle_minibatches_steps_on_the_acting_samples_only(learner):
     reference_batch = jax.tree.map(lambda x: x[kept], batch)
 
     def run(batch, minibatches, skip):
+        # Two epochs: Adam's step count must not advance on the skipped minibatches of
+        # the first. With 4 minibatches these are the previous test's two programs (the
+        # persistent cache compiles each once).
         config = PPOConfig(
-            epochs=3, minibatches=minibatches, target_kl=None, skip_idle_minibatches=skip
+            epochs=2, minibatches=minibatches, target_kl=None, skip_idle_minibatches=skip
         )
         state = init_train_state(config, params)
         return _jit_update(config, params)(state, batch, jax.random.key(4))[0].params
@@ -442,32 +461,37 @@ def test_learning_rate_anneals_by_iteration_not_optimiser_step(learner, mode):
     """A fresh optimiser (Adam step 0) at PPO iteration 5 of 10 steps with 55 % of the
     rate. Adam's first step is ``-lr * g / (|g| + eps)``, so the parameter change is
     exactly the unannealed one times 0.55. (A schedule on Adam's own step count, which
-    skipped minibatches and KL-stopped epochs leave behind, would give 1.)"""
+    skipped minibatches and KL-stopped epochs leave behind, would give 1.) The unannealed
+    step is the same program's at iteration 0, where the factor is exactly 1
+    (test_learning_rate_factor_by_hand): one compile serves both."""
     params, apply = learner
     batch = _batch(np.random.default_rng(12), params, apply, size=32)
+    config = PPOConfig(
+        update_mode=mode,
+        epochs=1,
+        minibatches=1,
+        policy_iterations=1,
+        value_iterations=1,
+        target_kl=None,
+        anneal_lr=True,
+        total_iterations=10,
+        # Paper mode: the value phase would step the shared encoder again from
+        # parameters the first phase moved differently; freeze it to keep one step.
+        critic_lr=0.0 if mode == "paper" else 1e-3,
+    )
+    run = _jit_update(config, params)
     steps = {}
-    for anneal in (False, True):
-        config = PPOConfig(
-            update_mode=mode,
-            epochs=1,
-            minibatches=1,
-            policy_iterations=1,
-            value_iterations=1,
-            target_kl=None,
-            anneal_lr=anneal,
-            total_iterations=10,
-            # Paper mode: the value phase would step the shared encoder again from
-            # parameters the first phase moved differently; freeze it to keep one step.
-            critic_lr=0.0 if mode == "paper" else 1e-3,
+    for iteration in (0, 5):
+        state = init_train_state(config, params).replace(
+            iteration=jnp.asarray(iteration, jnp.int32)
         )
-        state = init_train_state(config, params).replace(iteration=jnp.asarray(5, jnp.int32))
-        new = _jit_update(config, params)(state, batch, jax.random.key(5))[0].params
-        steps[anneal] = [
+        new = run(state, batch, jax.random.key(5))[0].params
+        steps[iteration] = [
             np.asarray(b) - np.asarray(a)
             for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(new), strict=True)
         ]
     moved = 0
-    for plain, annealed in zip(steps[False], steps[True], strict=True):
+    for plain, annealed in zip(steps[0], steps[5], strict=True):
         # atol: float32 rounding of parameters near 1 (the step itself is ~1e-3).
         np.testing.assert_allclose(annealed, 0.55 * plain, rtol=1e-3, atol=2e-7)
         moved += int(np.any(plain != 0))
@@ -499,7 +523,8 @@ def test_paper_update_policy_iterations_and_kl_stop(learner):
     assert int(m0["update_epochs"]) == 0
     assert float(m0["approx_kl"]) == pytest.approx(np.e - 2.0, rel=1e-4)
     assert _changed(params, held.params) == {"encoder": True, "actor": False, "critic": True}
-    # The actor Adam never stepped: its state is untouched; the critic's did.
+    # The actor Adam never stepped: its state is untouched (passed through, exact); the
+    # critic's did.
     for a, b in zip(
         jax.tree.leaves(held.opt_states[0]), jax.tree.leaves(fresh.opt_states[0]), strict=True
     ):
@@ -521,7 +546,9 @@ RUN_ITERATIONS = 3
 
 
 def _run(keys):
-    train = jax.jit(jax.vmap(make_train(RUN_ENV, EnvParams.train(), TINY, RUN_PPO, RUN_ITERATIONS)))
+    train = quick_jit(
+        jax.vmap(make_train(RUN_ENV, EnvParams.train(), TINY, RUN_PPO, RUN_ITERATIONS))
+    )
     out = train(keys)
     return train, jax.device_get(out)
 
@@ -553,8 +580,13 @@ def test_make_train_vmaps_seeds_in_one_compile(runs):
             jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x
         )
         np.testing.assert_array_equal(x[0], x[2])
+    # ema_decay 0 (RUN_PPO's default): the moving average is the learner itself.
+    assert RUN_PPO.ema_decay == 0.0
+    average = [np.asarray(x) for x in jax.tree.leaves(runner.train_state.ema_params)]
+    for got, want in zip(average, leaves, strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
     # Training changed the parameters.
-    init = jax.jit(init_params, static_argnums=(0, 2))(TINY, jax.random.split(keys[0])[0], KAPPA)
+    init = quick_jit(init_params, static_argnums=(0, 2))(TINY, jax.random.split(keys[0])[0], KAPPA)
     assert any(
         not np.array_equal(np.asarray(a), b[0])
         for a, b in zip(jax.tree.leaves(init), leaves, strict=True)
@@ -571,16 +603,18 @@ def test_make_train_is_deterministic(runs):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-@pytest.mark.parametrize("decay", [0.0, 0.75])
-def test_parameter_average_follows_the_learner(decay):
+def test_parameter_average_follows_the_learner():
     """Over two iterations the moving average is ``decay * average + (1 - decay) *
-    params`` by hand, starting from the initial parameters; decay 0 is the learner."""
+    params`` by hand, starting from the initial parameters. (Decay 0, where the average
+    is the learner, is RUN_PPO's own setting: checked on the whole runs above.)"""
+    decay = 0.75
     config = dataclasses.replace(RUN_PPO, ema_decay=decay)
-    iteration = jax.jit(make_iteration(RUN_ENV, EnvParams.train(), TINY, config))
-    params = init_params(TINY, jax.random.key(3), KAPPA)
-    runner = init_runner(
-        RUN_ENV, EnvParams.train(), config, init_train_state(config, params), jax.random.key(4)
+    iteration = quick_jit(make_iteration(RUN_ENV, EnvParams.train(), TINY, config))
+    params = quick_jit(init_params, static_argnums=(0, 2))(TINY, jax.random.key(3), KAPPA)
+    fresh = quick_jit(
+        lambda p, k: init_runner(RUN_ENV, EnvParams.train(), config, init_train_state(config, p), k)
     )
+    runner = fresh(params, jax.random.key(4))
     expected = [np.asarray(x, np.float64) for x in jax.tree.leaves(params)]
     for _ in range(2):
         runner, _ = iteration(runner)
@@ -589,8 +623,7 @@ def test_parameter_average_follows_the_learner(decay):
         average = jax.tree.leaves(runner.train_state.ema_params)
         for got, want in zip(average, expected, strict=True):
             np.testing.assert_allclose(np.asarray(got), want, rtol=1e-6, atol=1e-7)
-    moved = [not np.array_equal(a, b) for a, b in zip(expected, learner, strict=True)]
-    assert any(moved) == (decay > 0)
+    assert any(not np.array_equal(a, b) for a, b in zip(expected, learner, strict=True))
 
 
 # ------------------------------------------------------------------ validation
@@ -628,6 +661,36 @@ def test_ppo_config_validation(field, value):
         PPOConfig(**{field: value})
 
 
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("value_coef", 1e4),
+        ("entropy_coef", 1e4),
+        ("reward_scale", 1e4),
+        ("max_grad_norm", 1e7),
+        ("target_kl", 1e4),
+    ],
+)
+def test_ppo_config_upper_bounds(field, value):
+    with pytest.raises(ConfigError, match=rf"PPOConfig\.{field} = .*allowed range"):
+        PPOConfig(**{field: value})
+
+
+def test_update_rule_is_chosen_once_by_config():
+    """Each update mode is its own class with its own optimisers, built at construction;
+    the optimiser state layout matches :func:`init_train_state`'s."""
+    # Structure only: abstract parameters and states, nothing compiled.
+    params = jax.eval_shape(lambda: init_params(TINY, jax.random.key(0), KAPPA))
+    for mode, cls, count in (("joint", JointUpdate, 1), ("paper", PaperUpdate, 2)):
+        config = PPOConfig(update_mode=mode)
+        rule = update_rule(NETWORK, config)
+        assert type(rule) is cls and UPDATE_RULES[mode] is cls
+        assert rule.optimizers is rule.optimizers and len(rule.optimizers) == count
+        states = jax.eval_shape(lambda p, r=rule: tuple(tx.init(p) for tx in r.optimizers), params)
+        fresh = jax.eval_shape(lambda p, c=config: init_train_state(c, p).opt_states, params)
+        assert jax.tree.structure(states) == jax.tree.structure(fresh)
+
+
 def test_ppo_config_presets():
     paper = PPOConfig.paper()
     assert (paper.actor_lr, paper.critic_lr, paper.target_kl) == (4e-6, 5e-5, 0.01)
@@ -649,11 +712,17 @@ def test_two_robots_learn_to_swap():
     after 100 iterations the deterministic policy succeeds on the paper's evaluation
     protocol (true contact, 300 steps, held-out validation seeds), the untrained one never.
 
-    Measured with this setting (32 envs x 32 steps, lr 2e-3), seeds 0-8: validation
-    success 0.70-1.0 (seven of nine >= 0.85); the fixed seed reached 1.0.
+    Two robots on an empty circle see at most one neighbour, so one neighbour slot
+    (kappa 1) gives the same policy function as the default 5 (the GRUs skip the padded
+    slots) at a fifth of the GRU work per step.
+
+    Measured with this setting (32 envs x 32 steps, lr 2e-3, kappa 1), seeds 0-11:
+    validation success 0.88-1.0 (ten of twelve 1.0), collisions <= 0.11, the last ten
+    iterations' training success 0.83-1.0; the fixed seed reached 1.0. (Kappa 5, seeds
+    0-8: 0.70-1.0.)
     """
     from rvojax.config import StageConfig, TrainConfig, ValidationConfig
-    from rvojax.train import make_validator, validation_score
+    from rvojax.training import make_validator, validation_score
 
     lr = 2e-3
     config = TrainConfig(
@@ -661,13 +730,14 @@ def test_two_robots_learn_to_swap():
         ppo=PPOConfig(num_envs=32, rollout_steps=32, actor_lr=lr, encoder_lr=lr, critic_lr=lr),
         stages=(StageConfig(num_robots=2, iterations=100),),
         validation=ValidationConfig(episodes=100, robots=(2,)),
+        kappa=1,
     )
     stage = config.stages[0]
     env = NavigationEnv(stage.scenario(), config.kappa)
     train = jax.jit(make_train(env, config.env, config.network, config.ppo, stage.iterations))
     runner, metrics = train(jax.random.key(2))
     validate = make_validator(config)
-    untrained = jax.jit(init_params, static_argnums=(0, 2))(config.network, jax.random.key(2), 5)
+    untrained = quick_jit(init_params, static_argnums=(0, 2))(config.network, jax.random.key(2), 1)
     before = validate(untrained)["2"]
     after = validate(runner.train_state.params)["2"]
     successes = np.asarray(metrics["successes"]) / np.maximum(np.asarray(metrics["episodes"]), 1)

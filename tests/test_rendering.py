@@ -49,9 +49,35 @@ def test_plot_metrics_writes_png(tmp_path):
     width, height = png_size(path)
     assert width > 1000 and height > 600  # two scenario rows, three metric columns
     # Without a path the figure is returned (3 metrics x 2 scenarios + nothing else).
-    fig = rendering.plot_metrics(fake_results()[:5], paper={})
+    fig = rendering.plot_metrics(fake_results()[:5])
     assert len(fig.axes) == 3
+    assert {t.get_text() for t in fig.legends[0].get_texts()} == {"orca"}  # no references
     plt.close(fig)
+
+
+def test_plot_metrics_reference_lines_from_results_json_form():
+    """Reference numbers as ``results.json`` stores them (string robot numbers, ``null``
+    for a missing std) draw like the in-memory table (integer keys, NaN)."""
+    stored = {
+        "RL-RVO": {
+            "circle": {"6": [1.0, 78.29, 4.48, 1.09, 0.06], "8": [1.0, 83.75, None, 1.04, None]}
+        }
+    }
+    memory = {
+        "RL-RVO": {
+            "circle": {6: (1.0, 78.29, 4.48, 1.09, 0.06), 8: (1.0, 83.75, math.nan, 1.04, math.nan)}
+        }
+    }
+    drawn = []
+    for paper in (stored, memory):
+        fig = rendering.plot_metrics(fake_results()[:5], paper=paper)
+        travel = fig.axes[1]
+        (line,) = [x for x in travel.lines if x.get_label() == "RL-RVO (paper)"]
+        drawn.append((list(line.get_xdata()), list(line.get_ydata())))
+        assert [int(t) for t in travel.get_xticks()] == [6, 8, 10, 14, 16, 20]
+        plt.close(fig)
+    # The stored numbers pass through unchanged (no arithmetic): exact.
+    assert drawn[0] == drawn[1] == ([6, 8], [78.29, 83.75])
 
 
 def circle_episode(n: int = 6, steps: int = 40):

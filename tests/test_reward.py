@@ -1,9 +1,11 @@
-"""The RVO reward (paper eq. 5, SPEC section 4): the three cases with the paper's
+"""The RVO reward (paper eq. 5, docs/method.md section 4): the three cases with the paper's
 constants, judged on the pre-step state, the minimum over all in-range neighbours, and
 the configurable extras."""
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 
 import jax
@@ -14,12 +16,16 @@ import pytest
 from rvojax import ConfigError, EnvParams, LayoutScenario, NavigationEnv, RewardParams
 from rvojax.reward import rvo_reward
 
+# These programs run for milliseconds: compile them without LLVM's optimisation passes
+# (the same XLA graph, about half the compile time).
+quick_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
+
 SLOTS, SEGS, DISCS = 5, 1, 2
 PAPER = RewardParams()
 
 _ENV = NavigationEnv(LayoutScenario([[0.0, 0.0]], [[1.0, 0.0]], slots=SLOTS), kappa=1)
-_step = jax.jit(_ENV.step_env)
-_reward = jax.jit(rvo_reward)
+_step = quick_jit(_ENV.step_env)
+_reward = quick_jit(rvo_reward)
 
 
 def f32(x):
@@ -104,6 +110,80 @@ def test_reward_params_validation():
         RewardParams(danger_weight=-1.0)
     with pytest.raises(ConfigError, match=r"RewardParams\.danger_time"):
         RewardParams(danger_time=-0.1)
+
+
+REWARD_FIELDS = [f.name for f in dataclasses.fields(RewardParams)]
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf], ids=["nan", "inf", "-inf"])
+@pytest.mark.parametrize("field", REWARD_FIELDS)
+def test_reward_params_reject_non_finite(field, value):
+    with pytest.raises(ConfigError, match=rf"RewardParams\.{field} = .*allowed range"):
+        RewardParams(**{field: value})
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("free_base", 1e4),
+        ("risk_base", -1e4),
+        ("danger_base", 2e3),
+        ("velocity_weight", 1e4),
+        ("risk_weight", 1e4),
+        ("danger_weight", 1e4),
+        ("time_offset", 100.0),
+        ("danger_time", 100.0),
+        ("collision_penalty", 1.0),  # a penalty is <= 0
+        ("collision_penalty", -1e4),
+        ("arrival_bonus", -1.0),  # a bonus is >= 0
+        ("arrival_bonus", 1e4),
+    ],
+)
+def test_reward_params_reject_out_of_range(field, value):
+    with pytest.raises(ConfigError, match=rf"RewardParams\.{field} = .*allowed range"):
+        RewardParams(**{field: value})
+
+
+def test_reward_params_bounds_accept_the_presets():
+    RewardParams(danger_base=0.3, collision_penalty=-10.0, arrival_bonus=4.0)
+    RewardParams(free_base=-1.0, risk_base=0.0, collision_penalty=0.0)
+
+
+def _invalid_reward(command, desired, xi, params, valid, arrived=False, collided=False):
+    return float(
+        quick_jit(rvo_reward)(
+            f32(command),
+            f32(desired),
+            f32(xi),
+            jnp.asarray(arrived),
+            jnp.asarray(collided),
+            params,
+            jnp.asarray(valid),
+        )
+    )
+
+
+@pytest.mark.parametrize(
+    ("xi", "expected"),
+    [
+        (math.inf, -1.5),  # free: 0 - 1 * |0 - v_des|, no +0.3
+        (0.5, -1.2 / 0.7),  # inside, xi > 0.1: 0 - 1.2 / (xi + 0.2), no +0.3
+        (0.05, -3.6 / 0.25),  # danger: no danger_base (the authors' 0.3 here)
+    ],
+)
+def test_invalid_command_earns_no_bonus(xi, expected):
+    """``valid_command`` False (a non-finite action): every positive constant is dropped,
+    so the reward is never above 0; penalties stay."""
+    authors = RewardParams(danger_base=0.3, arrival_bonus=4.0, collision_penalty=-10.0)
+    assert _invalid_reward([0, 0], [1.5, 0], xi, authors, False) == pytest.approx(expected)
+    assert _invalid_reward([0, 0], [0, 0], math.inf, authors, False, arrived=True) == 0.0
+    hit = _invalid_reward([0, 0], [1.5, 0], math.inf, authors, False, collided=True)
+    assert hit == pytest.approx(-11.5)
+    # valid_command True is the plain reward (a second compiled program: round-off).
+    for arrived in (False, True):
+        plain = reward_of([0, 0], [1.5, 0], xi, arrived=arrived, params=authors)
+        kept = _invalid_reward([0, 0], [1.5, 0], xi, authors, True, arrived=arrived)
+        assert kept == pytest.approx(plain, rel=1e-6, abs=1e-7)
 
 
 def test_reward_batched_shapes():

@@ -3,6 +3,7 @@ time of a lone robot against an independent step count."""
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -13,6 +14,10 @@ from rvojax import CircleScenario, EnvParams, LayoutScenario, NavigationEnv
 from rvojax.baselines.desired import DesiredVelocityController
 from rvojax.rollout import run_episodes
 
+# These programs run for milliseconds: compile them without LLVM's optimisation passes
+# (the same XLA graph, about half the compile time).
+quick_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
+
 CONTROLLER = DesiredVelocityController()
 
 
@@ -21,7 +26,7 @@ def crowd():
     """A crowded circle driven by the naive controller: a mix of outcomes."""
     env = NavigationEnv(CircleScenario(num_robots=6, radius=2.0))
     params = EnvParams.evaluation(max_steps=45, reset_on_collision=False)
-    run = jax.jit(lambda keys: run_episodes(env, params, CONTROLLER, keys, record_positions=True))
+    run = quick_jit(lambda keys: run_episodes(env, params, CONTROLLER, keys, record_positions=True))
     stats, positions = run(jax.random.split(jax.random.key(0), 8))
     return jax.tree.map(np.asarray, stats), np.asarray(positions), params
 
@@ -76,7 +81,7 @@ def test_lone_robot_arrival_time(params, ramp_speeds):
             [[0.0, 0.0], [0.0, 10.0]], [[6.0, 0.0], [6.0, 10.0]], heading=[0.0, math.pi / 2]
         )
     )
-    run = jax.jit(lambda keys: run_episodes(env, params, CONTROLLER, keys, record_positions=True))
+    run = quick_jit(lambda keys: run_episodes(env, params, CONTROLLER, keys, record_positions=True))
     stats, positions = jax.tree.map(np.asarray, run(jax.random.split(jax.random.key(1), 1)))
     assert stats.success[0] and not stats.collision[0]
     tol = params.goal_tolerance

@@ -3,6 +3,7 @@ ConfigError checks on infeasible settings."""
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -20,6 +21,10 @@ from rvojax import (
 )
 from rvojax.scenarios import Layout, make_layout, scenario_names
 
+# These programs run for milliseconds: compile them without LLVM's optimisation passes
+# (the same XLA graph, about half the compile time).
+quick_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
+
 
 def np_layout(layout: Layout) -> Layout:
     return jax.tree.map(np.asarray, layout)
@@ -33,7 +38,7 @@ def pairwise(points):
 
 def batch(scenario, count, seed=0):
     keys = jax.random.split(jax.random.key(seed), count)
-    return np_layout(jax.jit(jax.vmap(scenario))(keys))
+    return np_layout(quick_jit(jax.vmap(scenario))(keys))
 
 
 # ---------------------------------------------------------------------------------------
@@ -119,7 +124,7 @@ def test_random_sample_points_dense_setting():
     spacing, via rejection or the lattice fallback."""
     scen = RandomScenario(num_robots=6, size=3.0, min_distance=1.0, candidates=2)
     keys = jax.random.split(jax.random.key(1), 32)
-    points = np.asarray(jax.jit(jax.vmap(scen.sample_points))(keys))
+    points = np.asarray(quick_jit(jax.vmap(scen.sample_points))(keys))
     assert points.shape == (32, 12, 2)
     for p in points:
         assert pairwise(p).min() >= 1.0 - 1e-5
@@ -326,3 +331,53 @@ def test_circle_min_robots_draws_a_range_of_crowd_sizes():
     assert min(counts) == 6 and max(counts) == 12 and len(counts) >= 5
     with pytest.raises(ConfigError, match="min_robots"):
         CircleScenario(num_robots=5, min_robots=6)
+
+
+# ---------------------------------------------------------------------------------------
+# Bounds: every constant finite and in range, the field named
+# ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("cls", "kwargs", "field"),
+    [
+        (CircleScenario, dict(num_robots=2000), "num_robots"),
+        (CircleScenario, dict(num_robots=4, slots=2.5), "slots"),
+        (CircleScenario, dict(num_robots=4, slots=5000), "slots"),
+        (CircleScenario, dict(radius=1e4), "radius"),
+        (CircleScenario, dict(body_radius=20.0), "body_radius"),
+        (CircleScenario, dict(position_jitter=1e4), "position_jitter"),
+        (RandomScenario, dict(size=1e4), "size"),
+        (RandomScenario, dict(body_radius=math.inf), "body_radius"),
+        (RandomScenario, dict(min_distance=1e4), "min_distance"),
+        (CorridorScenario, dict(length=1e4), "length"),
+        (CorridorScenario, dict(width=math.nan), "width"),
+        (CorridorScenario, dict(body_radius=20.0), "body_radius"),
+    ],
+)
+def test_scenario_constants_are_bounded(cls, kwargs, field):
+    with pytest.raises(ConfigError, match=rf"{cls.__name__}\.{field}\b.*(allowed range|integer)"):
+        cls(**kwargs)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        (dict(heading=[math.nan]), "heading"),
+        (dict(segments=[[[0.0, 5.0], [math.inf, 5.0]]]), "segments"),
+        (dict(discs=[[3.0, math.nan, 0.2]]), "discs"),
+        (dict(discs=[[3.0, 3.0, math.inf]]), "discs"),
+        (dict(radius=20.0), "radius"),
+        (dict(goal=[[2e3, 0.0]]), "goal"),  # beyond the arena bound, toward the parking
+    ],
+)
+def test_layout_scenario_arrays_are_finite_and_bounded(kwargs, field):
+    values = {"start": [[0.0, 0.0]], "goal": [[1.0, 1.0]], **kwargs}
+    with pytest.raises(ConfigError, match=rf"LayoutScenario\.{field}\[.*allowed range"):
+        LayoutScenario(**values)
+
+
+def test_mixture_probabilities_must_be_finite():
+    with pytest.raises(ConfigError, match=r"MixtureScenario\.probabilities must be finite"):
+        MixtureScenario(
+            (CircleScenario(num_robots=4), CircleScenario(num_robots=4)),
+            probabilities=(math.nan, 1.0),
+        )

@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 
 from rvojax import ConfigError
-from rvojax.validation import check_choice, check_range, is_concrete_number
+from rvojax.validation import (
+    check_choice,
+    check_finite_array,
+    check_path_component,
+    check_range,
+    is_concrete_number,
+)
 
 
 def test_config_error_is_a_value_error():
@@ -76,3 +82,26 @@ def test_check_choice():
     check_choice("Owner", "mode", "a", ("a", "b"))
     with pytest.raises(ConfigError, match=r"Owner\.mode = 'c' is not one of \('a', 'b'\)"):
         check_choice("Owner", "mode", "c", ("a", "b"))
+
+
+def test_check_finite_array_names_the_first_bad_entry():
+    check_finite_array("Owner", "points", [[0.0, 1.0], [2.0, -3.0]], -5.0, 5.0)
+    check_finite_array("Owner", "points", np.zeros((0, 2)))  # empty: nothing to check
+    for bad, where in (([[0.0, math.nan]], r"\[0, 1\] = nan"), ([1.0, 9.0], r"\[1\] = 9\.0")):
+        with pytest.raises(ConfigError, match=rf"Owner\.points{where} .*\[-5.0, 5.0\]"):
+            check_finite_array("Owner", "points", bad, -5.0, 5.0)
+    with pytest.raises(ConfigError, match=r"Owner\.points\[0\] = inf"):
+        check_finite_array("Owner", "points", [math.inf])  # infinite even without bounds
+
+
+@pytest.mark.parametrize("value", ["run", "my-run_2.1", "..hidden", "x" * 128])
+def test_check_path_component_accepts(value):
+    check_path_component("Owner", "name", value)
+
+
+@pytest.mark.parametrize(
+    "value", ["", ".", "..", "a/b", "../x", "a\\b", "sp ace", "nul\x00", "x" * 129, 7, None]
+)
+def test_check_path_component_rejects(value):
+    with pytest.raises(ConfigError, match=r"Owner\.name = .*one path component"):
+        check_path_component("Owner", "name", value)

@@ -9,7 +9,7 @@ The holonomic velocities a robot may choose are therefore restricted to the set 
 track within ``E``: a maximum speed that falls with the angle between ``v_H`` and the
 robot's heading.
 
-Tracking bound for *this* simulator's robot (SPEC section 2), derived here
+Tracking bound for *this* simulator's robot (docs/method.md section 2), derived here
 ------------------------------------------------------------------------
 The paper derives its bound for its own tracking law (a circular arc, then a straight
 line). The robots here track with paper eq. 4 of RL-RVO instead: with heading error
@@ -98,7 +98,7 @@ def tracking_error_factor(
 ) -> Array:
     """``G(phi)`` (s): bound on the tracking error per unit holonomic speed.
 
-    A robot of SPEC section 2 tracking a fixed holonomic velocity at angle ``phi`` from
+    A robot of docs/method.md section 2 tracking a fixed holonomic velocity at angle ``phi`` from
     its heading stays within ``|v_H| G(|phi|)`` of the holonomic trajectory (continuous
     time, heading deadband ignored; see the module docstring). Elementwise over
     ``angle`` (rad, any shape).
@@ -176,7 +176,7 @@ class NHOrcaController:
     Holonomic ORCA with radii inflated by the tracking error ``E`` and the holonomic
     velocity restricted, per robot, to the polygon of velocities its unicycle tracks
     within ``E`` (maximum speed reduced with the heading error, bound derived in the
-    module docstring from SPEC section 2 with the environment's ``tau`` and
+    module docstring from docs/method.md section 2 with the environment's ``tau`` and
     ``omega_max``). What is simplified is listed in the module docstring.
 
     Attributes:

@@ -62,7 +62,7 @@ class OrcaParams:
 
     Attributes:
       neighbor_distance: other agents whose centre is closer than this are neighbours
-        (m). Default 4.0, the robots' sensing range (SPEC section 3).
+        (m). Default 4.0, the robots' sensing range (docs/method.md section 3).
       time_horizon: ORCA's time horizon against other agents (s).
       time_horizon_obstacle: time horizon against segments (s). Default 5.0, the same as
         ``time_horizon``, as in RVO2's own examples (Blocks: 5/5, Circle: 10/10). It also
@@ -74,7 +74,7 @@ class OrcaParams:
         separate within one step.
       radius_margin: added to every body radius to get the ORCA radius (m). Default 0.1,
         so the ORCA radius of a 0.2 m robot is the training collision radius
-        ``R_c = body + safety margin = 0.3 m`` (SPEC section 1); segment constraints use
+        ``R_c = body + safety margin = 0.3 m`` (docs/method.md section 1); segment constraints use
         the same inflated radius.
     """
 
@@ -183,7 +183,8 @@ def _edge_lines(
     Follows the obstacle branch of RVO2's ``computeNewVelocity`` after the "already
     covered" test. For a 2-vertex obstacle the vertex at ``a`` (obstacle1) has
     direction ``d = unit(b - a)``, the vertex at ``b`` (obstacle2) direction ``-d``, both
-    are convex and each is the other's previous/next vertex.
+    are convex and each is the other's previous/next vertex. Kept as one function, in
+    RVO2's order, so it can be read line by line against the reference implementation.
 
     Shapes: ``a, b (E, 2)``; agent data unbatched. Returns ``point (E, 2)``,
     ``direction (E, 2)`` and ``emits (E,)`` (False where RVO2 ``continue``s without
@@ -705,7 +706,7 @@ class OrcaController:
     static discs are static agents, segments are 2-vertex RVO2 obstacles. The new ORCA
     velocity is commanded exactly (``rvojax.controller.command_to_action``); the
     environment then applies its velocity box and the omni -> differential-drive
-    conversion of SPEC section 2. Nothing accounts for the unicycle's tracking error, so
+    conversion of docs/method.md section 2. Nothing accounts for the unicycle's tracking error, so
     ORCA's collision-free guarantee does not carry over (see :class:`NHOrcaController`).
 
     Attributes:

@@ -10,6 +10,7 @@ RVO2's own output is stable under 1-ulp input perturbations.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import os
 import platform
@@ -30,6 +31,11 @@ from rvojax.baselines import NHOrcaController, OrcaController, OrcaParams, orca_
 from rvojax.baselines.nh_orca import speed_polygon, trackable_speed, tracking_error_factor  # noqa: E402
 from rvojax.baselines.orca import Lines, orca_lines  # noqa: E402
 from rvojax.rollout import run_episodes  # noqa: E402
+
+# The parity tests compile as the library runs (XLA's FMAs matter there); the other
+# programs run for milliseconds: compiled without LLVM's optimisation passes (the same
+# XLA graph, about half the compile time).
+quick_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
 
 N_MAX, S_MAX = 20, 3
 NUM_CONFIGS = 1000
@@ -377,7 +383,7 @@ def test_trajectories_match_rvo2_in_float64():
 def test_degenerate_inputs_are_finite():
     """Coincident agents with equal velocities, zero velocities, deep overlap, agents on
     segment vertices and on segments, zero-length and masked segments: no NaN/Inf."""
-    f = jax.jit(lambda *a: orca_velocities(*a, OrcaParams()))
+    f = quick_jit(lambda *a: orca_velocities(*a, OrcaParams()))
     n = 6
     position = np.array([[0, 0], [0, 0], [0, 0], [0.1, 0], [1, 1], [2, 0]], np.float32)
     segment = np.array([[[1, 1], [3, 1]], [[2, 0], [2, -2]], [[5, 5], [5, 5]]], np.float32)
@@ -404,7 +410,7 @@ def test_degenerate_inputs_are_finite():
                 assert np.all(np.isfinite(out)), name
                 assert np.all(np.linalg.norm(out, axis=1) <= 1.5 * (1 + 1e-5)), name
     # Lines of masked slots are clean too.
-    lines = orca_lines(
+    lines = quick_jit(lambda *a: orca_lines(*a, OrcaParams()))(
         position,
         cases["equal velocity"],
         np.full(n, 0.3, np.float32),
@@ -412,7 +418,6 @@ def test_degenerate_inputs_are_finite():
         np.zeros(n, bool),
         segment,
         np.ones(3, bool),
-        OrcaParams(),
     )
     assert all(np.all(np.isfinite(np.asarray(x))) for x in (lines.point, lines.direction))
 
@@ -429,7 +434,7 @@ def test_inactive_agents_and_masked_segments_do_not_influence():
     radius = np.full(n, 0.3, np.float32)
     active = np.arange(n) < active_n
     segment = np.array([[[-3, -3], [3, 3]], [[-3, 3], [3, -3]]], np.float32)
-    f = jax.jit(lambda *a: orca_velocities(*a, OrcaParams()))
+    f = quick_jit(lambda *a: orca_velocities(*a, OrcaParams()))
     static = np.zeros(n, bool)
     ghosts = np.asarray(
         f(position, velocity, pref, radius, active, static, segment, np.zeros(2, bool))
@@ -448,6 +453,7 @@ def test_inactive_agents_and_masked_segments_do_not_influence():
             np.zeros(2, bool),
         )
     )
+    # Same compiled program; the masked slots never enter the active agents' arithmetic.
     np.testing.assert_array_equal(ghosts[:active_n], clean[:active_n])
     assert np.all(ghosts[active_n:] == 0.0)
     # The same agents in RVO2 without the ghosts and segments.
@@ -469,13 +475,15 @@ def test_static_agents_take_full_responsibility():
     position = np.array([[0.0, 0.0], [2.0, 0.1]], np.float32)
     velocity = np.array([[1.0, 0.0], [0.0, 0.0]], np.float32)
     args = (position, velocity, np.full(2, 0.3, np.float32), np.ones(2, bool))
-    empty = (np.zeros((0, 2, 2), np.float32), np.zeros(0, bool), OrcaParams())
-    reciprocal = orca_lines(*args, np.zeros(2, bool), *empty)
-    static = orca_lines(*args, np.array([False, True]), *empty)
+    empty = (np.zeros((0, 2, 2), np.float32), np.zeros(0, bool))
+    lines = quick_jit(lambda *a: orca_lines(*a, OrcaParams()))
+    reciprocal = lines(*args, np.zeros(2, bool), *empty)
+    static = lines(*args, np.array([False, True]), *empty)
     u_half = np.asarray(reciprocal.point[0, 0]) - velocity[0]
     u_full = np.asarray(static.point[0, 0]) - velocity[0]
     np.testing.assert_allclose(u_full, 2.0 * u_half, rtol=1e-6, atol=1e-7)
     assert np.linalg.norm(u_half) > 1e-3
+    # Same compiled program, and the direction does not read the static flag: exact.
     np.testing.assert_array_equal(reciprocal.direction[0, 0], static.direction[0, 0])
 
 
@@ -510,10 +518,11 @@ def test_tracking_bound_holds_for_the_simulated_robot():
     position, heading = np.zeros((len(angles), 2)), np.zeros(len(angles))
     turning = np.ones(len(angles), bool)
     worst = np.zeros(len(angles))
+    to_unicycle, integrate = quick_jit(kin.omni_to_unicycle), quick_jit(kin.integrate_unicycle)
     for k in range(1, 80):
         linear, angular = (
             np.asarray(x)
-            for x in kin.omni_to_unicycle(
+            for x in to_unicycle(
                 jnp.asarray(target),
                 jnp.asarray(heading),
                 env.turn_time_constant,
@@ -525,7 +534,7 @@ def test_tracking_bound_holds_for_the_simulated_robot():
         turning &= angular != 0.0  # inside the deadband the transient is over
         new_position, new_heading = (
             np.asarray(x)
-            for x in kin.integrate_unicycle(
+            for x in integrate(
                 jnp.asarray(position),
                 jnp.asarray(heading),
                 jnp.asarray(linear),
@@ -545,8 +554,10 @@ def test_tracking_bound_holds_for_the_simulated_robot():
 def test_speed_polygon_is_inside_the_trackable_set():
     env = EnvParams.evaluation()
     tau, omega = env.turn_time_constant, env.max_angular_speed
+    polygon = quick_jit(speed_polygon, static_argnums=4)  # one program for every error
+    speeds = quick_jit(trackable_speed)
     for error in (0.05, 0.1, 0.2):
-        chain, valid = speed_polygon(error, 1.5, tau, omega, 4)
+        chain, valid = polygon(error, 1.5, tau, omega, 4)
         assert bool(valid)
         chain = np.asarray(chain)
         grid = np.stack(
@@ -557,10 +568,10 @@ def test_speed_polygon_is_inside_the_trackable_set():
             inside &= (b - a)[0] * (grid[:, 1] - a[1]) - (b - a)[1] * (grid[:, 0] - a[0]) >= 0
         assert inside.sum() > 100
         angle = np.arctan2(grid[:, 1], grid[:, 0])
-        limit = np.asarray(trackable_speed(angle, error, 1.5, tau, omega))
+        limit = np.asarray(speeds(angle, error, 1.5, tau, omega))
         assert np.all(np.linalg.norm(grid[inside], axis=1) <= limit[inside] + 1e-6)
     # A large tracking error makes the whole disc trackable: no polygon.
-    assert not bool(speed_polygon(10.0, 1.5, tau, omega, 4)[1])
+    assert not bool(polygon(10.0, 1.5, tau, omega, 4)[1])
 
 
 def test_nh_orca_velocities_respect_the_polygon():
@@ -569,12 +580,15 @@ def test_nh_orca_velocities_respect_the_polygon():
     rng = np.random.default_rng(4)
     n = 10
     heading = rng.uniform(-np.pi, np.pi, n).astype(np.float32)
-    lines = controller.speed_lines(jnp.asarray(heading), env)
+    lines = quick_jit(controller.speed_lines)(jnp.asarray(heading), env)
     position = rng.uniform(-2, 2, (n, 2)).astype(np.float32)
     velocity = rng.normal(size=(n, 2)).astype(np.float32) * 0.5
     pref = rng.normal(size=(n, 2)).astype(np.float32)
+    velocities = quick_jit(
+        lambda *a, lines: orca_velocities(*a, controller.params, extra_lines=lines)
+    )
     out = np.asarray(
-        orca_velocities(
+        velocities(
             position,
             velocity,
             pref,
@@ -583,8 +597,7 @@ def test_nh_orca_velocities_respect_the_polygon():
             np.zeros(n, bool),
             np.zeros((0, 2, 2), np.float32),
             np.zeros(0, bool),
-            controller.params,
-            extra_lines=lines,
+            lines=lines,
         )
     )
     violation = np.asarray(lines.direction)[..., 0] * (
@@ -601,7 +614,7 @@ def test_nh_orca_velocities_respect_the_polygon():
 def test_controllers_solve_the_six_robot_circle(controller):
     env = NavigationEnv(CircleScenario(num_robots=6))
     params = EnvParams.evaluation()
-    episodes = jax.jit(lambda keys: run_episodes(env, params, controller, keys)[0])
+    episodes = quick_jit(lambda keys: run_episodes(env, params, controller, keys)[0])
     stats = episodes(jax.random.split(jax.random.PRNGKey(0), 20))
     success = float(np.mean(stats.success))
     # Measured: 1.0 for both over these 20 episodes.
@@ -614,7 +627,7 @@ def test_controllers_batched_in_the_corridor(controller):
     """Whole episodes, vmapped over environments inside jit, between segment walls."""
     env = NavigationEnv(CorridorScenario(num_robots=6))
     params = EnvParams.evaluation()
-    episodes = jax.jit(lambda keys: run_episodes(env, params, controller, keys)[0])
+    episodes = quick_jit(lambda keys: run_episodes(env, params, controller, keys)[0])
     stats = episodes(jax.random.split(jax.random.PRNGKey(1), 2))
     # Measured: both succeed (orca in 89 steps, nh-orca in 68).
     assert np.all(np.asarray(stats.success)), controller.name

@@ -1,5 +1,6 @@
-"""Policies and training checkpoints on disk: exact round trips, every way of naming a
-policy, corrupt and mismatched files (CheckpointError naming the path), atomic writes."""
+"""Policies (rvojax.policy): the inference function, exact round trips of policy files,
+every way of naming a policy, corrupt and mismatched files (CheckpointError naming the
+path), atomic writes."""
 
 from __future__ import annotations
 
@@ -12,57 +13,27 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rvojax import CircleScenario, EnvParams, NavigationEnv, Observation
-from rvojax import checkpoint as ckpt
-from rvojax.checkpoint import (
+from rvojax import EnvParams, Observation
+from rvojax import policy as pol
+from rvojax.config import default_config, smoke_config
+from rvojax.networks import ActorCritic, NetworkConfig
+from rvojax.policy import (
     POLICY_FILE,
     CheckpointError,
     Policy,
     PolicyController,
-    latest_checkpoint_step,
     load_policy,
-    read_checkpoint_record,
+    make_inference_fn,
     read_policy,
-    restore_training_checkpoint,
     save_policy,
-    save_training_checkpoint,
 )
-from rvojax.config import default_config, smoke_config
-from rvojax.networks import ActorCritic, NetworkConfig, init_params
-from rvojax.ppo import PPOConfig, init_runner, init_train_state
 
 CONFIG = smoke_config(kappa=3)
 
 
-def _flat(tree):
-    """``{path: numpy array}`` with PRNG keys as their raw data."""
-    out = {}
-    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
-        if jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key):
-            leaf = jax.random.key_data(leaf)
-        out[jax.tree_util.keystr(path)] = np.asarray(leaf)
-    return out
-
-
-def _assert_bitwise_equal(a, b):
-    fa, fb = _flat(a), _flat(b)
-    assert fa.keys() == fb.keys()
-    for k in fa:
-        assert fa[k].dtype == fb[k].dtype and fa[k].shape == fb[k].shape, k
-        assert fa[k].tobytes() == fb[k].tobytes(), k
-
-
 @pytest.fixture(scope="module")
-def params():
-    @jax.jit
-    def perturbed(key):
-        # Off the initial values (which hold many exact zeros and ones).
-        leaves, tree = jax.tree.flatten(init_params(CONFIG.network, key, CONFIG.kappa))
-        keys = jax.random.split(jax.random.fold_in(key, 1), len(leaves))
-        noisy = [x + 0.1 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys, strict=True)]
-        return jax.tree.unflatten(tree, noisy)
-
-    return perturbed(jax.random.key(0))
+def params(make_perturbed_params):
+    return make_perturbed_params(CONFIG.network, CONFIG.kappa)
 
 
 @pytest.fixture(scope="module")
@@ -82,14 +53,11 @@ def saved(tmp_path, params):
     return tmp_path, file
 
 
-# ------------------------------------------------------------------ policies
-
-
-def test_save_read_round_trip(saved, params):
+def test_save_read_round_trip(saved, params, assert_bitwise_equal):
     tmp_path, file = saved
     assert file == tmp_path / "policy_dir" / POLICY_FILE and file.is_file()
     got, config, extra = read_policy(file)
-    _assert_bitwise_equal(got, params)
+    assert_bitwise_equal(got, params)
     assert config == CONFIG
     assert extra == {"iteration": 7, "x": [1]}
 
@@ -101,7 +69,7 @@ def test_policy_file_needs_only_numpy(saved, params):
         header = json.loads(bytes(data["header"]).decode())
         names = sorted(k for k in data.files if k != "header")
         arrays = {k: data[k] for k in names}
-    assert header["format"] == ckpt.POLICY_FORMAT and header["config"]["name"] == "smoke"
+    assert header["format"] == pol.POLICY_FORMAT and header["config"]["name"] == "smoke"
     assert all(k.startswith("param:params/") for k in names)
     kernel = params["params"]["actor"]["out"]["kernel"]
     np.testing.assert_array_equal(arrays["param:params/actor/out/kernel"], np.asarray(kernel))
@@ -118,13 +86,30 @@ def test_load_policy_acts_like_the_network(saved, params, obs):
     want = np.asarray(direct(params, obs))
     got = np.asarray(policy.act(obs))
     assert got.shape == (4, 3, 2)
+    # The same traced function jitted on its own: equal up to XLA's fusion choices.
     np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(policy.act_fn(policy.params, obs)), got, atol=1e-6)
     # The controller interface ignores key, state and env params.
     controller = policy.controller
     assert isinstance(controller, PolicyController) and controller.name == policy.name
-    np.testing.assert_array_equal(np.asarray(controller(None, obs, None, None)), got)
+    np.testing.assert_allclose(np.asarray(controller(None, obs, None, None)), got, atol=1e-6)
     assert policy.evaluation_params() == EnvParams.evaluation(action_scale=CONFIG.env.action_scale)
     assert policy.evaluation_params(max_steps=10).max_steps == 10
+
+
+def test_inference_fn_is_pure_and_shared_per_architecture(params, obs):
+    """One function per architecture, taking the parameters as an argument: equal
+    configs share it, it traces under jit/vmap with other parameters, and its value
+    depends on the parameters passed, not on any captured ones."""
+    act = make_inference_fn(CONFIG.network)
+    assert make_inference_fn(NetworkConfig(**vars(CONFIG.network))) is act
+    doubled = jax.tree.map(lambda x: 2.0 * x, params)
+    batched = jax.jit(jax.vmap(act, in_axes=(None, 0)))
+    np.testing.assert_allclose(
+        np.asarray(batched(doubled, obs)), np.asarray(jax.jit(act)(doubled, obs)), atol=1e-6
+    )
+    assert not np.allclose(np.asarray(act(doubled, obs)), np.asarray(act(params, obs)))
+    assert np.all(np.abs(np.asarray(act(params, obs))) <= 1.0)
 
 
 def test_load_policy_by_file_directory_and_run_directory(tmp_path, params):
@@ -149,9 +134,9 @@ def test_load_policy_relative_path(tmp_path, params, monkeypatch):
 def test_shipped_policies(tmp_path, params, monkeypatch):
     shipped = tmp_path / "policies"
     save_policy(shipped / "demo", params, CONFIG, extra={"shipped": True})
-    monkeypatch.setattr(ckpt, "PACKAGE_POLICIES", shipped)
+    monkeypatch.setattr(pol, "PACKAGE_POLICIES", shipped)
     assert load_policy("demo").extra == {"shipped": True}
-    assert ckpt.shipped_policies() == ["demo"]
+    assert pol.shipped_policies() == ["demo"]
     with pytest.raises(CheckpointError, match=r"no policy found at 'nope'.*\['demo'\]"):
         load_policy("nope")
 
@@ -166,7 +151,7 @@ def test_shipped_default_comes_from_the_default_preset():
 
 def test_missing_policy_lists_shipped_names(tmp_path):
     missing = tmp_path / "does" / "not" / "exist"
-    names = sorted(d.name for d in ckpt.PACKAGE_POLICIES.glob("*") if (d / POLICY_FILE).is_file())
+    names = sorted(d.name for d in pol.PACKAGE_POLICIES.glob("*") if (d / POLICY_FILE).is_file())
     with pytest.raises(CheckpointError) as info:
         load_policy(missing)
     message = str(info.value)
@@ -262,7 +247,7 @@ def test_atomic_policy_write(tmp_path, params, monkeypatch):
         f.write(b"half a file")
         raise OSError("disk full")
 
-    monkeypatch.setattr(ckpt.np, "savez", broken_savez)
+    monkeypatch.setattr(pol.np, "savez", broken_savez)
     with pytest.raises(OSError, match="disk full"):
         save_policy(directory, params, CONFIG, extra={"v": 3})
     monkeypatch.undo()
@@ -272,114 +257,98 @@ def test_atomic_policy_write(tmp_path, params, monkeypatch):
     assert read_policy(directory)[2] == {"v": 2}
 
 
-# ------------------------------------------------------------------ training checkpoints
+def _saved_arrays(file: Path):
+    with np.load(file) as data:
+        header = json.loads(bytes(data["header"]).decode())
+        arrays = {k: data[k] for k in data.files if k != "header"}
+    return header, arrays
 
 
-ENV = NavigationEnv(CircleScenario(num_robots=2), kappa=CONFIG.kappa)
-PPO = PPOConfig(num_envs=3)
+@pytest.mark.parametrize(
+    "value, pattern",
+    [
+        (np.nan, "holds NaN or infinite"),
+        (np.inf, "holds NaN or infinite"),
+        ("int32", "dtype int32, expected a real floating type"),
+        ("complex64", "dtype complex64, expected a real floating type"),
+        ("bool", "dtype bool, expected a real floating type"),
+    ],
+)
+def test_garbage_parameters_are_refused_naming_the_array(tmp_path, saved, value, pattern):
+    _, file = saved
+    header, arrays = _saved_arrays(file)
+    name = "param:params/actor/out/kernel"
+    kernel = arrays[name]
+    if isinstance(value, str):
+        arrays[name] = kernel.astype(value)
+    else:
+        arrays[name] = np.where(np.arange(kernel.size).reshape(kernel.shape) == 3, value, kernel)
+    path = tmp_path / "garbage" / POLICY_FILE
+    _write_npz(path, header, arrays)
+    with pytest.raises(CheckpointError, match=pattern) as info:
+        read_policy(path)
+    message = str(info.value)
+    assert "params/actor/out/kernel" in message and str(path) in message
+    assert "\n" not in message
 
 
-def _runner(params, seed):
-    runner = jax.jit(lambda ts, k: init_runner(ENV, EnvParams.train(), PPO, ts, k, 11))(
-        init_train_state(PPO, params), jax.random.key(seed)
-    )
-    return runner.replace(train_state=runner.train_state.replace(iteration=jnp.int32(seed)))
+def test_float64_parameters_load_as_the_networks_dtype(tmp_path, saved, params):
+    _, file = saved
+    header, arrays = _saved_arrays(file)
+    path = tmp_path / "f64" / POLICY_FILE
+    _write_npz(path, header, {k: v.astype(np.float64) for k, v in arrays.items()})
+    got, _, _ = read_policy(path)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(params), strict=True):
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # float32 -> 64 -> 32
 
 
-@pytest.fixture(scope="module")
-def runners(params):
-    return _runner(params, 5), _runner(jax.tree.map(lambda x: x * 2.0, params), 9)
+def test_random_bytes_are_not_called_pickled_data(tmp_path):
+    bad = tmp_path / "random" / POLICY_FILE
+    bad.parent.mkdir()
+    bad.write_bytes(np.random.default_rng(1).bytes(4096))
+    with pytest.raises(CheckpointError, match=r"not an \.npz archive") as info:
+        read_policy(bad)
+    assert "pickle" not in str(info.value)
 
 
-def test_runner_has_keys_and_empty_arrays(runners):
-    runner, _ = runners
-    leaves = jax.tree.leaves(runner)
-    assert any(jnp.issubdtype(x.dtype, jax.dtypes.prng_key) for x in leaves)
-    assert any(x.size == 0 for x in leaves)  # no segments, no discs
-    assert runner.env_state.segment.shape == (3, 0, 2, 2)
+def test_shapes_are_checked_before_any_data_is_read(tmp_path, saved, monkeypatch):
+    """A parameter declared far larger than its network needs (a small compressed file
+    can declare gigabytes) is refused from its .npy header alone."""
+    _, file = saved
+    header, arrays = _saved_arrays(file)
+    arrays["param:params/log_std"] = np.zeros((64, 1024, 1024), np.float32)  # 256 MB of zeros
+    path = tmp_path / "bomb" / POLICY_FILE
+    path.parent.mkdir()
+    with path.open("wb") as f:
+        np.savez_compressed(
+            f, header=np.frombuffer(json.dumps(header).encode(), np.uint8), **arrays
+        )
+    assert path.stat().st_size < 2_000_000
+    read = []
+    original = pol._npy_data
+    monkeypatch.setattr(pol, "_npy_data", lambda a, m: read.append(m) or original(a, m))
+    with pytest.raises(CheckpointError, match=r"wrong shapes.*params/log_std"):
+        read_policy(path)
+    assert all("param:" not in m for m in read)  # only the JSON header was read
 
 
-def test_training_checkpoint_round_trip(tmp_path, runners):
-    runner, template = runners
-    record = {"config": {"seed": 1}, "stage": 1, "stage_iteration": 0, "wall_s": 1.5}
-    directory = tmp_path / "checkpoints"
-    save_training_checkpoint(directory, 4, runner, record)
-    assert latest_checkpoint_step(directory) == 4
-    assert read_checkpoint_record(directory) == (4, record)
-    restored, got_record = restore_training_checkpoint(directory, template)
-    assert got_record == record
-    _assert_bitwise_equal(restored, runner)  # not the template's values
-    assert jax.random.key_impl(restored.key) == jax.random.key_impl(runner.key)
-    # The restored key draws the same numbers.
-    np.testing.assert_array_equal(
-        jax.random.uniform(restored.key, (4,)), jax.random.uniform(runner.key, (4,))
-    )
-    # Orbax's temporary directories are gone; the saved step is committed.
-    assert sorted(os.listdir(directory)) == ["4"]
-    assert not [p for p in directory.rglob("*") if "tmp" in p.name.lower()]
+def test_a_json_list_header_is_one_clear_error(tmp_path, saved):
+    _, file = saved
+    _, arrays = _saved_arrays(file)
+    path = tmp_path / "list" / POLICY_FILE
+    _write_npz(path, [1, 2, 3], arrays)
+    with pytest.raises(CheckpointError, match="header is a JSON list"):
+        read_policy(path)
 
 
-def test_restored_runner_reuses_compiled_programs(tmp_path, runners):
-    """A restored runner has the same jit signature as a fresh one (uncommitted arrays of
-    the same types), so resuming does not recompile the training step."""
-    runner, template = runners
-    save_training_checkpoint(tmp_path / "c", 1, runner, {})
-    restored, _ = restore_training_checkpoint(tmp_path / "c", template)
-    step = jax.jit(lambda r: r.replace(env_steps=r.env_steps + 1))
-    step(template)
-    step(restored)
-    assert step._cache_size() == 1
-    signature = lambda x: (x.dtype, x.shape, getattr(x, "weak_type", None), x.committed)
-    for a, b in zip(jax.tree.leaves(template), jax.tree.leaves(restored), strict=True):
-        assert signature(a) == signature(b)
-
-
-def test_training_checkpoints_keep_the_latest_two(tmp_path, runners):
-    runner, template = runners
-    directory = tmp_path / "checkpoints"
-    for step in (1, 2, 3):
-        later = runner.replace(env_steps=jnp.int32(100 * step))
-        save_training_checkpoint(directory, step, later, {"step": step})
-    assert sorted(os.listdir(directory)) == ["2", "3"]
-    restored, record = restore_training_checkpoint(directory, template)
-    assert record == {"step": 3} and int(restored.env_steps) == 300
-
-
-def test_training_checkpoint_of_an_older_state_format_is_refused(tmp_path, runners, monkeypatch):
-    """A checkpoint written before the optimiser-state layout changed (format 1, or no
-    format field at all) is refused by name, not restored into the wrong leaves."""
-    import rvojax.checkpoint as checkpoint
-
-    runner, template = runners
-    monkeypatch.setattr(checkpoint, "TRAINING_STATE_FORMAT", 1)
-    save_training_checkpoint(tmp_path / "old", 3, runner, {"stage": 0})
-    monkeypatch.setattr(checkpoint, "TRAINING_STATE_FORMAT", 2)
-    with pytest.raises(CheckpointError, match=r"training-state format 1.*format 2"):
-        read_checkpoint_record(tmp_path / "old")
-    with pytest.raises(CheckpointError, match="training-state format 1"):
-        restore_training_checkpoint(tmp_path / "old", template)
-
-
-def test_missing_and_corrupt_training_checkpoints(tmp_path, runners):
-    runner, template = runners
-    assert latest_checkpoint_step(tmp_path / "none") is None
-    with pytest.raises(CheckpointError, match="no training checkpoint found"):
-        read_checkpoint_record(tmp_path / "none")
-    (tmp_path / "empty").mkdir()
-    with pytest.raises(CheckpointError, match="no training checkpoint found"):
-        restore_training_checkpoint(tmp_path / "empty", template)
-    # A template of another shape (other num_envs): incompatible, named as such.
-    directory = tmp_path / "checkpoints"
-    save_training_checkpoint(directory, 2, runner, {"a": 1})
-    other = jax.jit(
-        lambda ts, k: init_runner(ENV, EnvParams.train(), PPOConfig(num_envs=2), ts, k)
-    )(runner.train_state, jax.random.key(0))
-    with pytest.raises(CheckpointError, match="incompatible") as info:
-        restore_training_checkpoint(directory, other)
-    assert str(directory) in str(info.value)
-    # Damaged state files.
-    for path in (directory / "2" / "state").rglob("*"):
-        if path.is_file() and path.stat().st_size > 0 and "METADATA" not in path.name:
-            path.write_bytes(b"\0" * path.stat().st_size)
-    with pytest.raises(CheckpointError):
-        restore_training_checkpoint(directory, template)
+def test_policy_files_are_readable_by_others_and_leftovers_are_removed(tmp_path, params):
+    directory = tmp_path / "perm"
+    # What a writer killed outright between creating and renaming its temp file leaves.
+    (directory).mkdir()
+    (directory / ".policy-killed.npz").write_bytes(b"")
+    file = save_policy(directory, params, CONFIG)
+    assert sorted(os.listdir(directory)) == [POLICY_FILE]
+    mask = os.umask(0o022)
+    os.umask(mask)
+    assert file.stat().st_mode & 0o777 == 0o666 & ~mask

@@ -1,0 +1,237 @@
+"""The ``train.py`` command line: ``python train.py --help`` (or ``python -m
+rvojax.training``).
+
+Every error of the user's input (flags, config values, run directories, checkpoints) ends
+the command with one ``error: ...`` line on stderr and exit code 2; divergence exits with
+3, a run directory that refuses writes with 4, Ctrl-C with 130, each with one line saying
+what is kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from rvojax.config import PRESETS, TrainConfig, preset
+from rvojax.policy import CheckpointError
+from rvojax.serialization import replace_path, to_dict
+from rvojax.training.driver import TrainResult, train
+from rvojax.training.legs import TrainingDiverged
+from rvojax.training.run_dir import RunWriteError, continue_hint, stored_config
+from rvojax.validation import ConfigError
+
+# Flags that set config fields: (flag attribute, dotted config field).
+CONFIG_FLAGS = (
+    ("seed", "seed"),
+    ("max_minutes", "max_minutes"),
+    ("num_envs", "ppo.num_envs"),
+    ("rollout_steps", "ppo.rollout_steps"),
+)
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors raise :class:`ConfigError`, so they take the
+    same one-line path as every other input error."""
+
+    def error(self, message: str):
+        raise ConfigError(f"{message} (python train.py --help lists the options)")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="python train.py",
+        description=(
+            "Train the RL-RVO BiGRU actor-critic with PPO on the circle curriculum. "
+            "Prints a progress bar, writes metrics.jsonl, orbax checkpoints and the best "
+            "policy (by validation success) to the run directory."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument(
+        "--preset",
+        default=None,
+        choices=sorted(PRESETS),
+        help="configuration preset: default (fast, tuned for a CPU; used when not given), "
+        "paper (the authors' hyperparameters), smoke (seconds, for testing)",
+    )
+    parser.add_argument(
+        "--out",
+        default=None,
+        help="run directory (default: runs/<preset>); must not hold a training checkpoint",
+    )
+    parser.add_argument(
+        "--resume",
+        metavar="DIR",
+        default=None,
+        help="continue the run in DIR from its latest good checkpoint, with its "
+        "stored config (bit-exact on CPU); a run stopped before its first checkpoint "
+        "starts over from iteration 0",
+    )
+    _add_config_flags(parser)
+    parser.add_argument(
+        "--max-iterations",
+        type=_positive_int,
+        default=None,
+        help="stop after this many iterations of the run in total (with a "
+        "checkpoint), to continue later with --resume",
+    )
+    parser.add_argument(
+        "--print-config", action="store_true", help="print the resolved config as JSON and exit"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--tensorboard",
+        action="store_true",
+        help="also write TensorBoard scalars (needs tensorboardX)",
+    )
+    return parser
+
+
+def _add_config_flags(parser: argparse.ArgumentParser) -> None:
+    """The flags that change the config (refused with --resume)."""
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="PRNG seed of the run; with candidate selection (config field selection, on "
+        "in the default preset) the candidates run seeds SEED, SEED+1, ... (preset value: "
+        + ", ".join(f"{name} {factory().seed}" for name, factory in sorted(PRESETS.items()))
+        + ")",
+    )
+    parser.add_argument(
+        "--max-minutes",
+        type=float,
+        default=None,
+        help="stop after this wall time, saving a checkpoint (preset value)",
+    )
+    parser.add_argument(
+        "--num-envs", type=int, default=None, help="environments stepped in parallel (preset value)"
+    )
+    parser.add_argument(
+        "--rollout-steps",
+        type=int,
+        default=None,
+        help="steps per environment per PPO iteration (preset value)",
+    )
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override any config field by dotted path, e.g. "
+        "--set ppo.actor_lr=1e-4 --set network.gru_hidden=128; tuples and "
+        'stages take JSON, e.g. --set \'stages=[{"num_robots": 10, '
+        '"iterations": 100}]\' (repeatable)',
+    )
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The preset with the config flags and ``--set`` overrides applied, in order."""
+    config = preset(args.preset or "default")
+    for flag, field in CONFIG_FLAGS:
+        value = getattr(args, flag)
+        if value is not None:
+            config = replace_path(config, field, value)
+    for item in args.overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set expects FIELD=VALUE, got {item!r}")
+        field, value = item.split("=", 1)
+        config = replace_path(config, field.strip(), value.strip())
+    return config
+
+
+def resolve(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
+    """The config and run directory the flags ask for (a resumed run's stored config)."""
+    if not args.resume:
+        config = config_from_args(args)
+        return config, Path(args.out or f"runs/{config.name}")
+    changed = [
+        f"--{k.replace('_', '-')}"
+        for k in ("preset", *(flag for flag, _ in CONFIG_FLAGS), "out")
+        if getattr(args, k) is not None
+    ] + (["--set"] if args.overrides else [])
+    if changed:
+        raise ConfigError(f"--resume uses the stored config; drop {', '.join(changed)}")
+    run_dir = Path(args.resume)
+    return stored_config(run_dir), run_dir
+
+
+def _run(args: argparse.Namespace, config: TrainConfig, run_dir: Path) -> TrainResult:
+    import jax
+
+    print(
+        f"run directory: {run_dir}  (preset {config.name}, seed {config.seed}, "
+        f"{config.total_iterations} iterations, devices {jax.devices()})"
+    )
+    return train(
+        config,
+        run_dir,
+        resume=bool(args.resume),
+        progress=not args.no_progress,
+        tensorboard=args.tensorboard,
+        max_iterations=args.max_iterations,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line ``argv`` (default: ``sys.argv[1:]``); returns the exit code
+    (``--help`` exits through SystemExit(0), as argparse does)."""
+    run_dir = None
+    try:
+        args = build_parser().parse_args(argv)
+        config, run_dir = resolve(args)
+        if args.print_config:
+            print(json.dumps(to_dict(config), indent=2))
+            return 0
+        result = _run(args, config, run_dir)
+    except (ConfigError, CheckpointError) as error:
+        return _fail(error, 2)
+    except TrainingDiverged as error:
+        return _fail(error, 3)
+    except RunWriteError as error:
+        return _fail(error, 4)
+    except KeyboardInterrupt:
+        hint = continue_hint(run_dir) if run_dir is not None else "nothing was started"
+        print(f"interrupted; {hint}", file=sys.stderr)
+        return 130
+    print(_summary(result, run_dir))
+    return 0
+
+
+def _summary(result: TrainResult, run_dir: Path) -> str:
+    """The last line of a run that ended or stopped without an error."""
+    validated = result.best_score > -math.inf
+    best = f"{result.best_score:.3f}" if validated else "n/a"
+    policy = run_dir / ("best" if validated else "final") / "policy.npz"
+    line = (
+        f"{'finished' if result.completed else 'stopped'} after {result.iterations} "
+        f"iterations; best validation score {best}; policy: {policy}"
+    )
+    if not result.completed:
+        line += f"; continue with python train.py --resume {run_dir}"
+    return line
+
+
+def _fail(error: Exception, code: int) -> int:
+    """Print ``error`` as one ``error:`` line (its text's lines joined) and return code."""
+    text = " ".join(line.strip() for line in str(error).splitlines() if line.strip())
+    print(f"error: {text}", file=sys.stderr)
+    return code
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

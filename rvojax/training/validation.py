@@ -1,0 +1,83 @@
+"""Validation during training: the paper's evaluation protocol on held-out seeds.
+
+:func:`make_validator` scores the run's policy (the parameters' moving average) every
+``validation.every`` iterations and at the end of every leg; :func:`validation_score` is
+the number the best policy and candidate selection go by.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import numpy as np
+
+from rvojax.config import TrainConfig
+from rvojax.env import EnvParams, NavigationEnv
+from rvojax.networks import NetworkConfig
+from rvojax.policy import PolicyController, make_inference_fn
+from rvojax.rollout import run_episodes
+from rvojax.scenarios import CircleScenario, RandomScenario
+
+Results = dict[str, dict[str, float | None]]
+
+
+@functools.lru_cache(maxsize=16)
+def _episodes_program(
+    scenario: str, robots: int, kappa: int, network: NetworkConfig, action_scale: float
+) -> Callable:
+    """``run(params, keys) -> EpisodeStats`` of one validation setting, jitted; shared by
+    every validator of the same setting in this process (one compile per setting)."""
+    act = make_inference_fn(network)
+    env_params = EnvParams.evaluation(action_scale=action_scale)
+    layout = (
+        CircleScenario(num_robots=robots)
+        if scenario == "circle"
+        else RandomScenario(num_robots=robots)
+    )
+    env = NavigationEnv(layout, kappa)
+
+    def run(params, keys):
+        controller = PolicyController(act, params, "validation")
+        return run_episodes(env, env_params, controller, keys)[0]
+
+    return jax.jit(run)
+
+
+def make_validator(config: TrainConfig) -> Callable[[Any], Results]:
+    """``validate(params) -> {robots: {success_rate, collision_rate, travel_time_mean,
+    avg_speed_mean}}`` on the paper's protocol (deterministic action, true-contact
+    collisions, 300 steps) over the held-out validation seeds; compiled once per setting.
+
+    Keys are the robot numbers as strings; ``travel_time_mean`` (steps, over successful
+    episodes) is None when no episode succeeded; ``avg_speed_mean`` is in m/s."""
+    val = config.validation
+    runs = {
+        robots: _episodes_program(
+            val.scenario, robots, config.kappa, config.network, config.env.action_scale
+        )
+        for robots in val.robots
+    }
+
+    def validate(params: Any) -> Results:
+        results = {}
+        for robots, run in runs.items():
+            keys = jax.random.split(jax.random.key(val.seed + robots), val.episodes)
+            stats = jax.device_get(run(params, keys))
+            ok = stats.success
+            results[str(robots)] = {
+                "success_rate": float(np.mean(ok)),
+                "collision_rate": float(np.mean(stats.collision)),
+                "travel_time_mean": float(np.mean(stats.travel_steps[ok])) if ok.any() else None,
+                "avg_speed_mean": float(np.mean(stats.mean_speed)),
+            }
+        return results
+
+    return validate
+
+
+def validation_score(results: Results) -> float:
+    """Mean success rate over the validation settings (the best-checkpoint criterion)."""
+    return float(np.mean([r["success_rate"] for r in results.values()]))
