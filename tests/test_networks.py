@@ -531,10 +531,15 @@ def test_network_config_accepts_lists_and_activations():
         NetworkConfig(gru_hidden=4, actor_hidden=(4,), critic_hidden=(4,), activation=activation)
         for activation in ("relu", "tanh", "elu", "gelu")
     ]
+    # The initial values depend on the key and the shapes only, so one initialisation
+    # serves every activation; each one's own initialisation must still build.
+    shapes = [jax.eval_shape(lambda c=cfg: init_params(c, jax.random.key(0), 2)) for cfg in configs]
+    assert all(jax.tree.structure(x) == jax.tree.structure(shapes[0]) for x in shapes)
 
     @quick_jit
-    def outputs(key, obs):  # every activation's init and forward pass in one program
-        return [ActorCritic(cfg).apply(init_params(cfg, key, 2), obs) for cfg in configs]
+    def outputs(key, obs):  # every activation's forward pass in one program
+        params = init_params(configs[0], key, 2)
+        return [ActorCritic(cfg).apply(params, obs) for cfg in configs]
 
     obs = _observation(np.random.default_rng(7), 2)
     for cfg, out in zip(configs, outputs(jax.random.key(0), obs), strict=True):

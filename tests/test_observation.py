@@ -266,8 +266,9 @@ def test_kernels_take_a_scene_and_params(scene):
     pair = state.scene(TRAIN)
     assert isinstance(pair, Scene)
     batched = jax.tree.map(lambda x: jnp.stack([x, x]), pair)
-    obs = quick_jit(jax.vmap(lambda s: build_observation(s, TRAIN, kappa=5)))(batched)
-    terms = quick_jit(jax.vmap(lambda s: neighbour_terms(s, TRAIN)))(batched)
+    obs, terms = quick_jit(
+        jax.vmap(lambda s: (build_observation(s, TRAIN, kappa=5), neighbour_terms(s, TRAIN)))
+    )(batched)
     via_env = observe(state)
     # The environment's own (separately compiled) call: equal to float32 round-off.
     for got, want in zip(jax.tree.leaves(obs), jax.tree.leaves(via_env), strict=True):

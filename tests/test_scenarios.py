@@ -136,8 +136,8 @@ def test_random_sample_points_dense_setting():
 )
 def test_random_lattice_fallback_spacing(size, min_distance, num_robots):
     scen = RandomScenario(num_robots=num_robots, size=size, min_distance=min_distance)
-    for seed in range(8):
-        points = np.asarray(scen._lattice_points(jax.random.key(seed)))
+    keys = jax.vmap(jax.random.key)(np.arange(8))
+    for points in np.asarray(quick_jit(jax.vmap(scen._lattice_points))(keys)):
         assert points.shape == (2 * num_robots, 2)
         assert pairwise(points).min() >= min_distance - 1e-5
         assert np.all(np.abs(points) <= 0.5 * size + 1e-6)
@@ -316,8 +316,9 @@ def test_layout_start_touching_obstacle_raises():
 def test_circle_min_robots_draws_a_range_of_crowd_sizes():
     scenario = CircleScenario(num_robots=12, min_robots=6, random_rotation=True)
     counts = set()
+    draw = quick_jit(scenario)
     for i in range(40):
-        layout = scenario(jax.random.key(i))
+        layout = draw(jax.random.key(i))
         k = int(layout.active.sum())
         counts.add(k)
         start = np.asarray(layout.start[:k])
