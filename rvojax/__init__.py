@@ -8,6 +8,7 @@ from rvojax.scenarios import (
     CorridorScenario,
     LayoutScenario,
     MixtureScenario,
+    PooledScenario,
     RandomScenario,
     make_scenario,
 )
@@ -35,6 +36,7 @@ __all__ = [
     "MixtureScenario",
     "NavigationEnv",
     "Observation",
+    "PooledScenario",
     "RandomScenario",
     "RewardParams",
     "load_policy",

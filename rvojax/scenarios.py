@@ -13,6 +13,7 @@ Coordinates are metres in the world frame, headings radians in ``(-pi, pi]``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Sequence
 from typing import Any, Protocol
@@ -671,6 +672,159 @@ class MixtureScenario:
         p = None if self.probabilities is None else jnp.asarray(self.probabilities)
         index = jax.random.choice(k_pick, len(layouts), p=None if p is None else p / p.sum())
         return jax.tree.map(lambda *xs: jnp.stack(xs)[index], *layouts)
+
+
+# The eight symmetries of a square centred on the origin (4 rotations, each with and
+# without a mirror), as 2x2 matrices of 0 and +-1: applying one is exact in floats.
+_SQUARE_SYMMETRIES = np.array(
+    [
+        [[1, 0], [0, 1]],
+        [[0, -1], [1, 0]],
+        [[-1, 0], [0, -1]],
+        [[0, 1], [-1, 0]],
+        [[1, 0], [0, -1]],
+        [[0, 1], [1, 0]],
+        [[-1, 0], [0, 1]],
+        [[0, -1], [-1, 0]],
+    ],
+    np.float32,
+)
+# Bases whose layout distribution is invariant under those symmetries and whose headings
+# are i.i.d. uniform, independent of the positions: the pool may re-randomise them.
+_AUGMENTABLE = (RandomScenario,)
+MAX_POOL_SIZE = 1 << 16
+# Layouts drawn per vmapped chunk while filling a pool (bounds the sampler's memory).
+_POOL_CHUNK = 1024
+_POOL_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
+
+
+@dataclasses.dataclass(frozen=True)
+class PooledScenario:
+    """A pool of ``size`` layouts pre-drawn once from ``base``; each reset picks one.
+
+    For training auto-reset: ``NavigationEnv.step`` computes a reset layout at every step
+    (and selects it where an episode ended), so a slow sampler such as
+    :class:`RandomScenario`'s sequential rejection loop costs every step. A pooled draw is
+    one gather. The pool is drawn from ``jax.random.split(key(seed), size)`` on first
+    use and cached per ``(base, size, seed)`` in this process (not a field: the scenario
+    stays a small hashable value whose repr names only base, size, seed and augment).
+
+    With ``augment`` (only for bases invariant under it, i.e. :class:`RandomScenario`)
+    each draw also applies a uniformly chosen symmetry of the square (rotation by a
+    multiple of 90 degrees, optionally mirrored; exact in floats, so every spacing and
+    bound of the base still holds) and redraws the active robots' headings uniformly,
+    which is exactly the base's distribution given the pooled positions: ``8 * size``
+    position sets instead of a fresh one per episode. Evaluation should keep the exact
+    base (the protocol's episode seeds).
+
+    Attributes:
+      base: the scenario to draw from (any :class:`Scenario`).
+      size: pooled layouts, in ``[1, MAX_POOL_SIZE]``.
+      seed: PRNG seed of the pool.
+      augment: random square symmetry and fresh headings at each draw.
+    """
+
+    base: Scenario
+    size: int = 4096
+    seed: int = 0
+    augment: bool = True
+
+    def __post_init__(self) -> None:
+        owner = "PooledScenario"
+        needed = ("num_slots", "num_segments", "num_discs")
+        if not callable(self.base) or not all(hasattr(self.base, n) for n in needed):
+            raise ConfigError(
+                f"{owner}.base must be a scenario (callable, with {', '.join(needed)}), "
+                f"got {type(self.base).__name__}"
+            )
+        for name, high in (("size", MAX_POOL_SIZE), ("seed", 2**32 - 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise ConfigError(f"{owner}.{name} must be an integer, got {value!r}")
+            check_range(owner, name, value, 1 if name == "size" else 0, high, integer=True)
+        if not isinstance(self.augment, (bool, np.bool_)):
+            raise ConfigError(f"{owner}.augment must be True or False, got {self.augment!r}")
+        if self.augment and not isinstance(self.base, _AUGMENTABLE):
+            raise ConfigError(
+                f"{owner}.augment: rotating/mirroring the square and redrawing headings "
+                "keeps the layout distribution only of a "
+                f"{' or '.join(c.__name__ for c in _AUGMENTABLE)} base, not "
+                f"{type(self.base).__name__}; use augment=False"
+            )
+
+    @property
+    def num_slots(self) -> int:
+        return self.base.num_slots
+
+    @property
+    def num_segments(self) -> int:
+        return self.base.num_segments
+
+    @property
+    def num_discs(self) -> int:
+        return self.base.num_discs
+
+    def layouts(self) -> tuple[Layout, Layout]:
+        """``(pool, varying)``: the pooled layouts as NumPy arrays and, per field, a
+        Python bool saying whether that field has the leading ``(size,)`` axis (fields
+        equal in every layout, such as radius or active, are stored once)."""
+        return _draw_pool(self.base, int(self.size), int(self.seed), bool(self.augment))
+
+    def __call__(self, key: Array) -> Layout:
+        k_pick, k_sym, k_head = jax.random.split(key, 3)
+        pool, varying = self.layouts()
+        index = jax.random.randint(k_pick, (), 0, self.size)
+        layout = jax.tree.map(
+            lambda x, v: jnp.asarray(x)[index] if v else jnp.asarray(x), pool, varying
+        )
+        if not self.augment:
+            return layout
+        m = jnp.asarray(_SQUARE_SYMMETRIES)[jax.random.randint(k_sym, (), 0, 8)]
+        # x * (a, c) + y * (b, d): one term is +-0, so the sum is exact (no rounding).
+        turn = lambda p: p[..., :1] * m[:, 0] + p[..., 1:] * m[:, 1]
+        active = layout.active[:, None]
+        heading = _random_headings(k_head, layout.num_slots)
+        # Parked slots keep their positions and headings: only active robots move.
+        return layout.replace(
+            start=jnp.where(active, turn(layout.start), layout.start),
+            goal=jnp.where(active, turn(layout.goal), layout.goal),
+            heading=jnp.where(layout.active, heading, layout.heading),
+            segment=turn(layout.segment),
+            disc_position=turn(layout.disc_position),
+        )
+
+
+@functools.lru_cache(maxsize=8)
+def _draw_pool(base: Scenario, size: int, seed: int, augment: bool) -> tuple[Layout, Layout]:
+    """``size`` layouts of ``base`` as NumPy arrays, constant fields folded (see
+    :meth:`PooledScenario.layouts`)."""
+    pool = _drawn_layouts(base, size, seed)
+    if augment:
+        # Active headings are redrawn at every draw; zeroing them lets the field fold.
+        pool = pool.replace(heading=np.where(pool.active, 0.0, pool.heading).astype(np.float32))
+    varying = jax.tree.map(lambda x: bool(np.any(x != x[:1])), pool)
+    pool = jax.tree.map(lambda x, v: x if v else x[0], pool, varying)
+    return pool, varying
+
+
+@functools.lru_cache(maxsize=8)
+def _drawn_layouts(base: Scenario, size: int, seed: int) -> Layout:
+    """``base`` at the keys ``jax.random.split(key(seed), size)``, as ``(size, ...)``
+    NumPy arrays; drawn once per process and argument triple."""
+    chunk = min(size, _POOL_CHUNK)
+    chunks = -(-size // chunk)
+
+    def draw(first: Array) -> Layout:
+        keys = jax.random.split(jax.random.key(seed), chunks * chunk)
+        return jax.vmap(base)(jax.lax.dynamic_slice_in_dim(keys, first, chunk))
+
+    # An ahead-of-time compiled program runs at once even when the pool is first asked
+    # for inside a jit or vmap trace, so the pool becomes a constant of the traced
+    # program, not a computation in it. Without LLVM's optimisation passes this one-off
+    # program compiles several times faster, which outweighs its slower run.
+    compiled = jax.jit(draw).lower(0).compile(_POOL_COMPILER_OPTIONS)
+    parts = [jax.tree.map(np.asarray, compiled(i * chunk)) for i in range(chunks)]
+    return jax.tree.map(lambda *xs: np.concatenate(xs)[:size], *parts)
 
 
 SCENARIOS = {"circle": CircleScenario, "random": RandomScenario, "corridor": CorridorScenario}

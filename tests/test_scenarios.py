@@ -14,8 +14,11 @@ from rvojax import (
     CircleScenario,
     ConfigError,
     CorridorScenario,
+    EnvParams,
     LayoutScenario,
     MixtureScenario,
+    NavigationEnv,
+    PooledScenario,
     RandomScenario,
     make_scenario,
 )
@@ -46,7 +49,7 @@ def batch(scenario, count, seed=0):
 # ---------------------------------------------------------------------------------------
 def test_circle_layout():
     n = 6
-    lay = np_layout(CircleScenario(num_robots=n)(jax.random.key(3)))
+    lay = np_layout(quick_jit(CircleScenario(num_robots=n))(jax.random.key(3)))
     assert lay.start.shape == (n, 2) and lay.goal.shape == (n, 2)
     np.testing.assert_allclose(np.linalg.norm(lay.start, axis=1), 4.0, atol=1e-5)
     np.testing.assert_allclose(lay.goal, -lay.start, atol=1e-6)  # antipodal goals
@@ -249,7 +252,7 @@ def test_layout_scenario_errors():
 )
 def test_slots_pad_with_inactive_parked_robots(scenario):
     assert scenario.num_slots == 5
-    lay = np_layout(scenario(jax.random.key(0)))
+    lay = np_layout(quick_jit(scenario)(jax.random.key(0)))
     assert lay.start.shape == (5, 2) and lay.heading.shape == (5,) and lay.radius.shape == (5,)
     np.testing.assert_array_equal(lay.active, [True, True, True, False, False])
     parked = lay.start[3:]
@@ -382,3 +385,122 @@ def test_mixture_probabilities_must_be_finite():
             (CircleScenario(num_robots=4), CircleScenario(num_robots=4)),
             probabilities=(math.nan, 1.0),
         )
+
+
+# ---------------------------------------------------------------------------------------
+# Pooled layouts (fast random auto-reset)
+# ---------------------------------------------------------------------------------------
+# One small pool shared by the tests below (drawn once per process, then cached) and one
+# compiled batched draw of it: 3 robots in 5 slots, so parked slots are covered too.
+POOL_BASE = RandomScenario(num_robots=3, size=4.0, slots=5)
+POOL = PooledScenario(POOL_BASE, size=8, seed=3)
+_pool_draws = quick_jit(jax.vmap(POOL))
+
+
+def pooled(seed):
+    """48 draws of POOL from the keys of ``seed``."""
+    return np_layout(_pool_draws(jax.random.split(jax.random.key(seed), 48)))
+
+
+def _square_images(points):
+    """The 8 images of ``(..., 2)`` points under the symmetries of the square."""
+    x, y = points[..., 0], points[..., 1]
+    rotations = [(x, y), (-y, x), (-x, -y), (y, -x)]
+    return [np.stack(p, -1) for r in rotations for p in (r, (r[0], -r[1]))]
+
+
+def _pool_image(points, pool):
+    """``(pool entry, symmetry)`` of which ``(6, 2)`` active starts + goals are the exact
+    image, or None."""
+    for i in range(pool.start.shape[0]):
+        entry = np.concatenate([pool.start[i, :3], pool.goal[i, :3]])
+        for s, image in enumerate(_square_images(entry)):
+            if np.array_equal(image, points):
+                return i, s
+    return None
+
+
+def test_pooled_layouts_keep_the_random_constraints():
+    assert (POOL.num_slots, POOL.num_segments, POOL.num_discs) == (5, 0, 0)
+    lays = pooled(1)
+    for start, goal in zip(lays.start[:, :3], lays.goal[:, :3], strict=True):
+        points = np.concatenate([start, goal])
+        assert pairwise(points).min() >= 1.0 - 1e-5
+        assert np.all(np.abs(points) <= 2.0)
+    np.testing.assert_array_equal(lays.active, np.tile([True] * 3 + [False] * 2, (48, 1)))
+    assert np.all(np.linalg.norm(lays.start[:, 3:], axis=-1) > 1e3)  # parked slots stay
+    np.testing.assert_array_equal(lays.heading[:, 3:], 0.0)
+    assert np.all(np.abs(lays.heading) <= np.pi) and np.std(lays.heading[:, 0]) > 0.3
+    # Every draw is the exact image of a pooled layout under a symmetry of the square,
+    # and the draws use several pool entries and several symmetries.
+    pool, varying = POOL.layouts()
+    assert varying.start and not varying.radius and pool.start.shape == (8, 5, 2)
+    hits = [
+        _pool_image(np.concatenate([s[:3], g[:3]]), pool)
+        for s, g in zip(lays.start, lays.goal, strict=True)
+    ]
+    assert None not in hits
+    assert len({i for i, _ in hits}) >= 5 and len({s for _, s in hits}) >= 5
+
+
+def test_pooled_draw_is_deterministic_per_key():
+    a, b, c = pooled(5), pooled(5), pooled(6)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(a.heading, c.heading) and not np.array_equal(a.start, c.start)
+    flat = a.start[:, :3].reshape(48, -1)
+    assert len({tuple(row) for row in flat}) > 16  # 64 distinct layouts to draw from
+
+
+def test_pooled_scenario_value_semantics():
+    same = PooledScenario(RandomScenario(num_robots=3, size=4.0, slots=5), size=8, seed=3)
+    assert same == POOL and hash(same) == hash(POOL)
+    # The evaluation keys compiled programs by repr: it must not hold the arrays.
+    assert repr(POOL) == f"PooledScenario(base={POOL_BASE!r}, size=8, seed=3, augment=True)"
+    assert PooledScenario(POOL_BASE, size=8, seed=4) != POOL
+    # Without augmentation a draw is one pooled layout as drawn (the same pool).
+    plain = PooledScenario(POOL_BASE, size=8, seed=3, augment=False)
+    lay = np_layout(quick_jit(plain)(jax.random.key(0)))
+    pool, varying = plain.layouts()
+    assert varying.heading
+    i = int(np.argmax([np.array_equal(lay.start, s) for s in pool.start]))
+    np.testing.assert_array_equal(lay.start, pool.start[i])
+    np.testing.assert_array_equal(lay.heading, pool.heading[i])
+    PooledScenario(CorridorScenario(num_robots=2), size=2, augment=False)  # any base
+
+
+def test_pooled_scenario_in_the_auto_reset():
+    env = NavigationEnv(POOL)
+    params = EnvParams.train(max_steps=1)  # every step ends the episode and resets
+
+    @quick_jit
+    def reset_then_step(key):
+        k_reset, k_step = jax.random.split(key)
+        _, state = env.reset(k_reset, params)
+        action = jax.numpy.zeros((POOL.num_slots, 2))
+        _, new, _, _, _, info = env.step(k_step, state, action, params)
+        return state, new, info["episode_done"]
+
+    first, after, done = reset_then_step(jax.random.key(7))
+    assert bool(done) and int(after.step) == 0
+    pool, _ = POOL.layouts()
+    for state in (first, after):
+        points = np.concatenate([state.position[:3], state.goal[:3]])
+        assert _pool_image(points, pool) is not None
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        (dict(base=POOL_BASE, size=0), "size"),
+        (dict(base=POOL_BASE, size=2.5), "size"),
+        (dict(base=POOL_BASE, size=10**6), "size"),
+        (dict(base=POOL_BASE, seed=-1), "seed"),
+        (dict(base=POOL_BASE, augment="yes"), "augment"),
+        (dict(base=3), "base"),
+        (dict(base=CorridorScenario(num_robots=2)), "augment"),  # not square-symmetric
+    ],
+)
+def test_pooled_scenario_errors(kwargs, field):
+    with pytest.raises(ConfigError, match=rf"PooledScenario\.{field}\b"):
+        PooledScenario(**kwargs)
