@@ -31,11 +31,13 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 from jax.experimental import checkify
 
 from rvojax import geometry as geo
 from rvojax import kinematics as kin
+from rvojax import rules
 from rvojax.observation import (
     NEIGHBOUR_DIM,
     PROPRIO_DIM,
@@ -53,6 +55,15 @@ from rvojax.validation import ConfigError, check_range
 Array = jax.Array
 
 ACTION_DIM = 2
+# The EnvParams switches of the authors'-simulator rules, in the order of its docstring.
+AUTHORS_RULES = (
+    "turn_clip_upper_only",
+    "round_controls",
+    "round_observation",
+    "cones_on_raw_command",
+    "zero_velocity_static",
+    "empty_neighbour_token",
+)
 
 
 @struct.dataclass
@@ -91,6 +102,27 @@ class EnvParams:
       segment_horizon: the same for line segments (s).
       inverse_time_offset: the 0.2 in ``r_e = 1 / (t_e + 0.2)`` (s).
       reward: :class:`~rvojax.reward.RewardParams`.
+
+    The authors'-simulator rules (all off by default; :meth:`authors` turns them on). Each
+    reproduces what the simulator the paper's Table III was measured in computes
+    (hanruihua/intelligent-robot-simulator v2.5 driven by rl_rvo_nav's ``gym_env`` and
+    ``policy_test/post_train.py``; docs/method.md section 9):
+
+      turn_clip_upper_only: bound the turn rate from above only (``omni2diff``), so
+        clockwise turns are unbounded (:func:`~rvojax.kinematics.omni_to_unicycle`).
+      round_controls: round the action to 0.01 before ``v + mu a`` (``post_train``:
+        ``np.round(action, 2)``) and ``(v, omega)`` to 0.01 before integrating
+        (``move_from_omni``: ``np.round(omni2diff(...), 2)``).
+      round_observation: round every observation entry to 0.01 (``ir_gym``:
+        ``np.round(observation, 2)``).
+      cones_on_raw_command: the cones (observation and reward) judge ``v + mu a`` before
+        the velocity box and the speed limit (``mrnav.step_ir`` passes the unclipped
+        command to ``rvo_inter``; only ``move_forward`` clips it).
+      zero_velocity_static: a neighbour whose velocity is exactly zero gets the VO apex of a
+        static obstacle even while it navigates (``rvo_inter.config_vo_circle2``: ``if mvx
+        == 0 and mvy == 0: mode = 'vo'``), e.g. every robot at the first step.
+      empty_neighbour_token: a robot with no neighbour in range is fed one all-zero
+        8-vector (``ir_gym``: ``exter_obs = np.zeros(8)``) instead of an empty sequence.
     """
 
     dt: float = 0.1
@@ -114,6 +146,12 @@ class EnvParams:
     segment_horizon: float = 1.0
     inverse_time_offset: float = 0.2
     reward: RewardParams = RewardParams()
+    turn_clip_upper_only: bool = False
+    round_controls: bool = False
+    round_observation: bool = False
+    cones_on_raw_command: bool = False
+    zero_velocity_static: bool = False
+    empty_neighbour_token: bool = False
 
     def __post_init__(self) -> None:
         o = "EnvParams"
@@ -136,6 +174,13 @@ class EnvParams:
             check_range(o, name, getattr(self, name), 0.0, 1e4, low_open=True)
         check_range(o, "heading_deadband", self.heading_deadband, 0.0, 3.14159266)
         check_range(o, "max_steps", self.max_steps, 1, 10**7, integer=True)
+        for name in ("reset_on_collision", "remove_collided", *AUTHORS_RULES):
+            value = getattr(self, name)
+            # Arrays and tracers are rebuilt leaves inside transformations: not checked.
+            if isinstance(value, (str, int, float, np.number)) and not isinstance(
+                value, (bool, np.bool_)
+            ):
+                raise ConfigError(f"EnvParams.{name} must be true or false, got {value!r}")
 
     @classmethod
     def train(cls, **overrides: Any) -> EnvParams:
@@ -152,6 +197,18 @@ class EnvParams:
         values.update(overrides)
         return cls(**values)
 
+    @classmethod
+    def authors(cls, **overrides: Any) -> EnvParams:
+        """The conditions the paper's Table III was measured in: :meth:`evaluation` with
+        every authors'-simulator rule on (the class docstring lists them) and the test
+        scripts' action scale ``mu = 1.0`` (``policy_test.py``: ``acceler_vel=1.0``, for
+        a policy trained with 0.5). Use it to compare with the paper; the physical
+        :meth:`evaluation` stays the default everywhere else."""
+        values: dict[str, Any] = {name: True for name in AUTHORS_RULES}
+        values["action_scale"] = 1.0
+        values.update(overrides)
+        return cls.evaluation(**values)
+
     def replace(self, **changes: Any) -> EnvParams:  # typed wrapper of flax's replace
         return dataclasses.replace(self, **changes)
 
@@ -165,7 +222,8 @@ class EnvState:
       heading: ``(N,)`` (rad).
       velocity: ``(N, 2)`` actual world-frame velocity ``v (cos theta, sin theta)`` (m/s);
         zero from the step a robot arrives or collides.
-      command: ``(N, 2)`` velocity commanded at the last step, zero after reset (m/s).
+      command: ``(N, 2)`` velocity commanded at the last step as the cones judge it (the
+        unclipped ``v + mu a`` under ``cones_on_raw_command``), zero after reset (m/s).
       goal: ``(N, 2)`` (m).
       radius: ``(N,)`` body radii (m).
       active: ``(N,)`` bool robot slots in use.
@@ -246,9 +304,18 @@ def collision_flags(state: EnvState, margin: float | Array, present: Array) -> A
     return present & (robot_hit | disc_hit | seg_hit)
 
 
-def _command(velocity: Array, action: Array, commanded: Array, params: EnvParams) -> Array:
-    """``(N, 2)`` commanded velocity ``v + mu a``, boxed and speed-limited (m/s); zero for
-    the robots not ``commanded`` (``(N,)`` bool: not moving, or a non-finite action)."""
+def _command(
+    velocity: Array, action: Array, commanded: Array, params: EnvParams
+) -> tuple[Array, Array]:
+    """The commands of one step, both ``(N, 2)`` (m/s) and zero for the robots not
+    ``commanded`` (``(N,)`` bool: not moving, or a non-finite action).
+
+    Returns ``(command, judged)``: ``command = v + mu a`` boxed and speed-limited, which the
+    robot tracks, and the command the cones judge: the same, or with
+    ``params.cones_on_raw_command`` the unclipped ``v + mu a``. With
+    ``params.round_controls`` the action is first rounded to 0.01.
+    """
+    action = rules.when(params.round_controls, rules.round_hundredths, action)
     # Masked after the arithmetic, not before: a select on the action would change how
     # XLA fuses (and rounds) ``v + mu a`` for every robot. A non-finite entry only
     # reaches the rows the mask drops, and no gradient flows through the environment.
@@ -259,16 +326,19 @@ def _command(velocity: Array, action: Array, commanded: Array, params: EnvParams
         params.max_velocity_component,
         params.max_speed,
     )
-    return jnp.where(commanded[:, None], command, 0.0)
+    command = jnp.where(commanded[:, None], command, 0.0)
+    raw = lambda _: jnp.where(commanded[:, None], velocity + params.action_scale * action, 0.0)
+    return command, rules.when(params.cones_on_raw_command, raw, command)
 
 
 def _move(
-    state: EnvState, command: Array, acting: Array, params: EnvParams
+    state: EnvState, command: Array, judged: Array, acting: Array, params: EnvParams
 ) -> tuple[EnvState, Array]:
     """Track ``command`` for one period (paper eq. 4, then the exact arc).
 
-    Returns the state one step on (position, heading, velocity and command of the
-    ``acting`` robots updated) and the ``(N,)`` forward speeds (m/s)."""
+    Returns the state one step on (position, heading and velocity of the ``acting``
+    robots updated, :attr:`EnvState.command` set to ``judged``, what the next observation's
+    cones judge) and the ``(N,)`` forward speeds (m/s)."""
     linear, angular = kin.omni_to_unicycle(
         command,
         state.heading,
@@ -276,7 +346,10 @@ def _move(
         params.max_angular_speed,
         params.heading_deadband,
         params.stop_speed,
+        params.turn_clip_upper_only,
     )
+    linear = rules.when(params.round_controls, rules.round_hundredths, linear)
+    angular = rules.when(params.round_controls, rules.round_hundredths, angular)
     new_position, new_heading = kin.integrate_unicycle(
         state.position, state.heading, linear, angular, params.dt, params.arc_threshold
     )
@@ -287,7 +360,7 @@ def _move(
         position=position,
         heading=heading,
         velocity=velocity,
-        command=command,
+        command=judged,
         step=state.step + 1,
     )
     return moved, linear
@@ -432,12 +505,12 @@ class NavigationEnv:
         v_des = desired_velocity(
             state.position, state.goal, ~acting, params.desired_speed, params.goal_tolerance
         )
-        command = _command(state.velocity, action, acting & finite, params)
+        command, judged = _command(state.velocity, action, acting & finite, params)
         # The reward judges the command against the cones of the pre-step state.
-        terms = self.neighbour_terms(state, params, command)
+        terms = self.neighbour_terms(state, params, judged)
         min_collision_time = jnp.min(terms.collision_time, axis=1, initial=jnp.inf)
 
-        moved, linear = _move(state, command, acting, params)
+        moved, linear = _move(state, command, judged, acting, params)
         collided_now, arrived_now = _events(state, moved, acting, params)
         # A robot that stops this step is a static obstacle from now on: zero velocity, so
         # its neighbours' next observation and reward see it with a VO apex at 0.
@@ -448,7 +521,7 @@ class NavigationEnv:
             collided=state.collided | collided_now,
         )
         reward = rvo_reward(
-            command, v_des, min_collision_time, arrived_now, collided_now, params.reward, finite
+            judged, v_des, min_collision_time, arrived_now, collided_now, params.reward, finite
         )
         reward = jnp.where(acting, reward, 0.0)
 

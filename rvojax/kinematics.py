@@ -10,6 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from rvojax import rules
 from rvojax.geometry import norm, wrap_angle
 
 Array = jax.Array
@@ -38,12 +39,18 @@ def omni_to_unicycle(
     max_angular_speed: float | Array,
     heading_deadband: float | Array,
     stop_speed: float | Array,
+    upper_only: bool | Array = False,
 ) -> tuple[Array, Array]:
     """Paper eq. 4: omnidirectional command ``(..., 2)`` -> ``(v, omega)``, each ``(...)``.
 
-    ``delta = wrap(heading - atan2(v_y, v_x))``, ``omega = clip(-delta / tau, +-omega_max)``
-    (both sides: the authors' code bounds it from above only), ``omega = 0`` inside the
-    heading deadband, ``v = max(0, |v_cmd| cos delta)``, and both zero below ``stop_speed``.
+    ``delta = wrap(heading - atan2(v_y, v_x))``, ``omega = clip(-delta / tau, +-omega_max)``,
+    ``omega = 0`` inside the heading deadband, ``v = max(0, |v_cmd| cos delta)``, and both
+    zero below ``stop_speed``.
+
+    ``upper_only``: bound ``omega`` from above only, as the authors' simulator does
+    (``mobile_robot.omni2diff``: ``if w > w_max: w = w_max``), so clockwise turns are
+    unbounded (up to ``pi / tau`` = 15.7 rad/s). Physically wrong; the authors'-conditions
+    rule of :meth:`rvojax.env.EnvParams.authors`.
     """
     speed = norm(command)
     moving = speed > stop_speed
@@ -51,7 +58,8 @@ def omni_to_unicycle(
     safe_command = jnp.where(moving[..., None], command, jnp.array([1.0, 0.0], command.dtype))
     target = jnp.arctan2(safe_command[..., 1], safe_command[..., 0])
     delta = wrap_angle(heading - target)
-    omega = jnp.clip(-delta / turn_time_constant, -max_angular_speed, max_angular_speed)
+    omega = jnp.minimum(-delta / turn_time_constant, max_angular_speed)
+    omega = rules.unless(upper_only, lambda w: jnp.maximum(w, -max_angular_speed), omega)
     omega = jnp.where(jnp.abs(delta) < heading_deadband, 0.0, omega)
     linear = jnp.maximum(0.0, speed * jnp.cos(delta))
     return jnp.where(moving, linear, 0.0), jnp.where(moving, omega, 0.0)

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from rvojax import geometry as geo
+from rvojax import rules
 
 Array = jax.Array
 
@@ -132,6 +133,12 @@ class ObservationParams(Protocol):
       disc_horizon, segment_horizon: collision times at or beyond these count as none,
         for robots and discs, and for segments (s).
       inverse_time_offset: the 0.2 in ``r_e = 1 / (t_e + 0.2)`` (s).
+      zero_velocity_static: a robot with exactly zero velocity is seen as static (VO
+        apex) even while it navigates (an authors'-simulator rule).
+      empty_neighbour_token: a robot with no neighbour in range gets one all-zero
+        8-vector in its last slot, marked present (an authors'-simulator rule).
+      round_observation: every observation entry rounded to 0.01 (an authors'-simulator
+        rule).
     """
 
     safety_margin: float | Array
@@ -141,6 +148,9 @@ class ObservationParams(Protocol):
     disc_horizon: float | Array
     segment_horizon: float | Array
     inverse_time_offset: float | Array
+    zero_velocity_static: bool | Array
+    empty_neighbour_token: bool | Array
+    round_observation: bool | Array
 
 
 class _Discs(NamedTuple):
@@ -218,10 +228,12 @@ def neighbour_terms(scene: Scene, params: ObservationParams) -> NeighbourTerms:
         & ~jnp.eye(n, dtype=bool)
         & (gap <= params.sensing_range)
     )
+    standing = lambda stopped: stopped | jnp.all(scene.velocity == 0.0, axis=-1)
+    static = rules.when(params.zero_velocity_static, standing, scene.stopped)
     robots = _disc_terms(
         scene,
         ego_radius,
-        _Discs(position, scene.velocity, scene.radius, scene.stopped),
+        _Discs(position, scene.velocity, scene.radius, static),
         robot_valid,
         params.disc_horizon,
     )
@@ -325,4 +337,12 @@ def build_observation(scene: Scene, params: ObservationParams, *, kappa: int) ->
         axis=-1,
     )
     proprio = jnp.where(scene.present[:, None], proprio, 0.0)
+
+    def token(m: Array) -> Array:
+        empty = ~jnp.any(m, axis=-1, keepdims=True) & scene.present[:, None]
+        return m | (empty & (jnp.arange(kappa) == kappa - 1))
+
+    mask = rules.when(params.empty_neighbour_token, token, mask)
+    proprio = rules.when(params.round_observation, rules.round_hundredths, proprio)
+    neighbours = rules.when(params.round_observation, rules.round_hundredths, neighbours)
     return Observation(proprio=proprio, neighbours=neighbours, neighbour_mask=mask)

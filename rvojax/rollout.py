@@ -36,6 +36,9 @@ class EpisodeStats:
       travel_steps: ``(E,)`` step at which the last robot arrived (meaningful on success).
       mean_speed: ``(E,)`` each robot's mean ``|v|`` over the steps it was moving,
         averaged over the active robots (m/s).
+      team_speed: ``(E,)`` the paper's average speed: per step the mean ``|v|`` over all
+        active robots (those that already arrived count 0), averaged over the episode's
+        steps (m/s; ``post_train.py`` of the authors' code).
       arrived, collided: ``(E, N)`` per-robot outcome.
       arrival_step: ``(E, N)`` step of arrival (0 if the robot never arrived).
     """
@@ -46,6 +49,7 @@ class EpisodeStats:
     length: Array
     travel_steps: Array
     mean_speed: Array
+    team_speed: Array
     arrived: Array
     collided: Array
     arrival_step: Array
@@ -59,6 +63,7 @@ class _Carry:
     length: Array
     speed_sum: Array
     moving_steps: Array
+    team_speed_sum: Array
     arrival_step: Array
 
 
@@ -193,6 +198,7 @@ def _episode_stats(carry: _Carry) -> EpisodeStats:
         length=carry.length,
         travel_steps=jnp.max(carry.arrival_step, axis=1),
         mean_speed=mean_speed,
+        team_speed=carry.team_speed_sum / jnp.maximum(carry.length, 1),
         arrived=arrived,
         collided=collided,
         arrival_step=carry.arrival_step,
@@ -220,8 +226,10 @@ def _run_batch(
         length=jnp.zeros(e, jnp.int32),
         speed_sum=jnp.zeros((e, n)),
         moving_steps=jnp.zeros((e, n), jnp.int32),
+        team_speed_sum=jnp.zeros(e),
         arrival_step=jnp.zeros((e, n), jnp.int32),
     )
+    robots = jnp.maximum(jnp.sum(state.active, axis=1), 1)
 
     def one_step(carry: _Carry, t: Array) -> _Carry:
         step_keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(act_keys)
@@ -239,15 +247,16 @@ def _run_batch(
 
         acting = info["acting"] & live[:, None]
         # The speed driven during the step (a robot arriving now ends it at rest).
-        speed = info["speed"]
+        speed = jnp.where(acting, info["speed"], 0.0)
         arrived_now = info["arrived_now"] & live[:, None]
         return _Carry(
             state=jax.tree.map(keep, new_state, carry.state),
             obs=jax.tree.map(keep, obs, carry.obs),
             finished=carry.finished | info["episode_done"],
             length=jnp.where(live, info["episode_length"], carry.length),
-            speed_sum=carry.speed_sum + jnp.where(acting, speed, 0.0),
+            speed_sum=carry.speed_sum + speed,
             moving_steps=carry.moving_steps + acting.astype(jnp.int32),
+            team_speed_sum=carry.team_speed_sum + jnp.sum(speed, axis=1) / robots,
             arrival_step=jnp.where(arrived_now, t + 1, carry.arrival_step),
         )
 

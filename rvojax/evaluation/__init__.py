@@ -27,6 +27,8 @@ from rvojax.evaluation.cli import build_parser, main
 from rvojax.evaluation.paper import PAPER_RESULTS
 from rvojax.evaluation.policies import BUILTIN_POLICIES, EvalPolicy, policy_label, resolve_policy
 from rvojax.evaluation.protocol import (
+    CONDITIONS,
+    DEFAULT_CONDITIONS,
     DEFAULT_EPISODES,
     DEFAULT_ROBOTS,
     DEFAULT_SCENARIOS,
@@ -36,11 +38,11 @@ from rvojax.evaluation.protocol import (
     PaddedScenario,
     SettingResult,
     build_scenario,
+    condition_params,
     episode_keys,
     parse_list,
     parse_robots,
     summarize,
-    team_speed,
 )
 from rvojax.evaluation.report import default_out_dir, markdown_table, write_outputs
 from rvojax.evaluation.runner import Evaluator, draw_episodes, evaluate, plan_settings
@@ -48,6 +50,8 @@ from rvojax.evaluation.workers import default_cache_dir, enable_compilation_cach
 
 __all__ = [
     "BUILTIN_POLICIES",
+    "CONDITIONS",
+    "DEFAULT_CONDITIONS",
     "DEFAULT_EPISODES",
     "DEFAULT_ROBOTS",
     "DEFAULT_SCENARIOS",
@@ -61,6 +65,7 @@ __all__ = [
     "SettingResult",
     "build_parser",
     "build_scenario",
+    "condition_params",
     "default_cache_dir",
     "default_out_dir",
     "draw_episodes",
@@ -75,6 +80,5 @@ __all__ = [
     "policy_label",
     "resolve_policy",
     "summarize",
-    "team_speed",
     "write_outputs",
 ]

@@ -21,12 +21,14 @@ import jax
 from rvojax.env import EnvParams
 from rvojax.evaluation.policies import EvalPolicy, resolve_policy
 from rvojax.evaluation.protocol import (
+    DEFAULT_CONDITIONS,
     DEFAULT_EPISODES,
     DEFAULT_ROBOTS,
     DEFAULT_SCENARIOS,
     SCENARIO_IDS,
     EvaluationError,
     SettingResult,
+    check_conditions,
     parse_list,
     parse_robots,
 )
@@ -59,19 +61,21 @@ class _Parser(argparse.ArgumentParser):
 DESCRIPTION = (
     "Evaluate navigation policies on the RL-RVO paper's protocol (docs/method.md section 7): "
     "all episodes of a setting in parallel, deterministic action, sensing range "
-    "4 m, step limit 300, true-contact collisions. Writes a Table III-style "
-    "markdown table (ours beside the paper's RL-RVO and NH-ORCA), results.json "
+    "4 m, step limit 300, true-contact collisions, under physical conditions and/or the "
+    "conditions of the authors' simulator (docs/method.md section 9). Writes a Table "
+    "III-style markdown table (ours beside the paper's RL-RVO and NH-ORCA), results.json "
     "with every figure, and PNG figures to --out."
 )
 EPILOG = (
-    "Metrics: success = every robot within 0.2 m of its goal, no collision, within "
-    "the step limit; travel time = step at which the last robot arrives, over "
-    "successful episodes; average speed = per episode, each robot's mean |v| over "
-    "the steps it was moving, averaged over robots (mean/std over all episodes); "
+    "Metrics (the paper's definitions): success = every robot within 0.2 m of its goal, "
+    "no collision, within the step limit; travel time = episode length of the "
+    "successful episodes (the step the last robot arrives); team speed = per step the "
+    "mean |v| over all robots (arrived ones count 0), averaged over the episode, then "
+    "over all episodes; per-robot speed (rvojax's) = each robot's mean |v| while moving; "
     "action cost = median time of one jitted controller call for one environment "
     "divided by its robots. Exit status 2 with one 'error: ...' line on bad input. "
     "Examples: python eval.py --policy orca,nh-orca; python eval.py --policy "
-    "runs/default --robots 10,20 --episodes 50 --json"
+    "runs/default --robots 10,20 --episodes 50 --conditions physical --json"
 )
 
 
@@ -116,6 +120,15 @@ def _add_setting_arguments(parser: argparse.ArgumentParser) -> None:
         default=0,
         help="base seed of the episode layouts (the same for every policy); the same "
         "arguments give the identical table; default: 0",
+    )
+    parser.add_argument(
+        "--conditions",
+        default=",".join(DEFAULT_CONDITIONS),
+        help="comma-separated simulator conditions: physical (rvojax's simulator, the "
+        "policy's own action scale) and/or authors (the rules of the simulator the "
+        "paper's numbers were measured in: one-sided turn clip, 0.01 rounding, cones on "
+        "the unclipped command, zero-velocity neighbours static, zero token for an empty "
+        "neighbourhood, mu = 1.0, 9 m random square); default: " + ",".join(DEFAULT_CONDITIONS),
     )
     parser.add_argument(
         "--max-steps",
@@ -183,6 +196,7 @@ class Request:
     names: tuple[str, ...]
     scenarios: tuple[str, ...]
     robots: tuple[int, ...]
+    conditions: tuple[str, ...]
     policies: list[EvalPolicy]
     plot_robots: int
     workers: int
@@ -216,6 +230,7 @@ def _request(args: argparse.Namespace) -> Request:
         raise EvaluationError("--policy is empty")
     scenarios = parse_list(args.scenarios)
     robots = parse_robots(args.robots)
+    conditions = check_conditions(parse_list(args.conditions))
     plot_robots = _plot_robots(args, robots)
     if args.seed < 0 or args.seed >= 2**31:
         raise EvaluationError(f"--seed must be in [0, 2**31), got {args.seed}")
@@ -228,9 +243,11 @@ def _request(args: argparse.Namespace) -> Request:
         cache_dir = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
         enable_compilation_cache(cache_dir)
     policies = [resolve_policy(n).with_max_steps(args.max_steps) for n in names]
-    plan_settings(scenarios, robots)  # validates every setting before any compile
+    plan_settings(scenarios, robots, conditions=conditions)  # validated before any compile
     out = Path(args.out) if args.out else default_out_dir(names)
-    return Request(names, scenarios, robots, policies, plot_robots, workers, cache_dir, out)
+    return Request(
+        names, scenarios, robots, conditions, policies, plot_robots, workers, cache_dir, out
+    )
 
 
 def _figures(args: argparse.Namespace) -> bool:
@@ -262,10 +279,15 @@ def _meta(
         "policies": {p.name: p.description for p in request.policies},
         "scenarios": list(request.scenarios),
         "robots": list(request.robots),
+        "conditions": list(request.conditions),
         "episodes": args.episodes,
         "seed": args.seed,
         "max_steps": args.max_steps or int(EnvParams.evaluation().max_steps),
-        "env_params": {p.name: to_dict(p.env_params) for p in request.policies},
+        "env_params": {
+            f"{p.name} ({c})": to_dict(p.under(c).env_params)
+            for p in request.policies
+            for c in request.conditions
+        },
         "wall_s": wall,
         "compile_s": sum(r.compile_s + r.cost_compile_s for r in results),
         "draw_s": sum(r.draw_s for r in results),
@@ -293,6 +315,7 @@ def _evaluate(args: argparse.Namespace, request: Request, figures: bool) -> list
         progress=not args.no_progress,
         workers=request.workers,
         cache_dir=request.cache_dir,
+        conditions=request.conditions,
     )
 
 

@@ -16,27 +16,48 @@ from rvojax.evaluation.policies import policy_label
 from rvojax.evaluation.protocol import SettingResult
 
 
+def _plotted(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Records as the metric plot draws them: the paper's speed (the team speed) as the
+    speed, and the conditions in the policy's label when both were run."""
+    several = len({r.get("conditions", "physical") for r in records}) > 1
+    out = []
+    for r in records:
+        r = dict(r)
+        if several:
+            r["policy"] = f"{r['policy']} ({r.get('conditions', 'physical')})"
+        if r.get("team_speed_mean") is not None:
+            r["avg_speed_mean"], r["avg_speed_std"] = r["team_speed_mean"], r["team_speed_std"]
+        out.append(r)
+    return out
+
+
 def plot_metrics(
     records: Sequence[Mapping[str, Any]], path: str | Path | None = None, dpi: int = 120
 ) -> Any:
-    """:func:`rvojax.rendering.plot_metrics` with the paper's RL-RVO and NH-ORCA curves
+    """:func:`rvojax.rendering.plot_metrics` of success, travel time and the paper's
+    (team) speed, with the paper's RL-RVO and NH-ORCA curves
     (:data:`~rvojax.evaluation.paper.PAPER_RESULTS`) as references."""
-    return rendering.plot_metrics(records, path, paper=PAPER_RESULTS, dpi=dpi)
+    return rendering.plot_metrics(_plotted(records), path, paper=PAPER_RESULTS, dpi=dpi)
 
 
 def write_figures(
     results: Sequence[SettingResult], out: Path, plot_robots: int | None
 ) -> list[Path]:
-    """``metrics.png`` and one ``trajectories_<policy>.png`` per policy (episode 0 of
-    every scenario at ``plot_robots`` robots, where recorded) in ``out``."""
+    """``metrics.png`` and one ``trajectories_<policy>[-authors].png`` per policy and
+    conditions (episode 0 of every scenario at ``plot_robots`` robots, where recorded)
+    in ``out``."""
     written = [plot_metrics([r.to_json() for r in results], out / "metrics.png")]
-    for policy in dict.fromkeys(r.policy for r in results):
+    for policy, conditions in dict.fromkeys((r.policy, r.conditions) for r in results):
         panels = [
             (r.scenario, r.trajectory)
             for r in results
-            if r.policy == policy and r.trajectory is not None and r.robots == plot_robots
+            if (r.policy, r.conditions) == (policy, conditions)
+            and r.trajectory is not None
+            and r.robots == plot_robots
         ]
         if panels:
-            path = out / f"trajectories_{policy_label(policy)}.png"
-            written.append(rendering.plot_trajectory_panels(panels, path, policy=policy))
+            suffix = "" if conditions == "physical" else f"-{conditions}"
+            path = out / f"trajectories_{policy_label(policy)}{suffix}.png"
+            label = policy if conditions == "physical" else f"{policy} ({conditions})"
+            written.append(rendering.plot_trajectory_panels(panels, path, policy=label))
     return written

@@ -18,7 +18,7 @@ from typing import Any
 from rvojax.baselines import DesiredVelocityController, NHOrcaController, OrcaController
 from rvojax.controller import Controller
 from rvojax.env import EnvParams
-from rvojax.evaluation.protocol import EvaluationError
+from rvojax.evaluation.protocol import EvaluationError, condition_params
 from rvojax.policy import CheckpointError, PolicyController, load_policy, shipped_policies
 from rvojax.serialization import to_dict
 from rvojax.validation import ConfigError
@@ -50,6 +50,8 @@ class EvalPolicy:
         :func:`rvojax.rollout.run_from_states`).
       uses_observation: the controller reads the observation (False: it gets zeros,
         and the observation is never computed).
+      conditions: the conditions ``env_params`` belong to (``physical`` or ``authors``,
+        see :mod:`rvojax.evaluation.protocol`).
     """
 
     name: str
@@ -62,6 +64,14 @@ class EvalPolicy:
     description: str
     chunk_size: int | None = None
     uses_observation: bool = True
+    conditions: str = "physical"
+
+    def under(self, conditions: str) -> EvalPolicy:
+        """This (physically evaluated) policy under ``conditions``."""
+        if conditions == self.conditions:
+            return self
+        env_params = condition_params(conditions, self.env_params)
+        return dataclasses.replace(self, env_params=env_params, conditions=conditions)
 
     def with_max_steps(self, max_steps: int | None) -> EvalPolicy:
         """This policy with the step limit ``max_steps`` (``None``: unchanged).

@@ -1,20 +1,31 @@
-"""The paper's evaluation protocol (docs/method.md section 7): settings, episode seeds
-and metrics.
+"""The paper's evaluation protocol (docs/method.md section 7): settings, conditions,
+episode seeds and metrics.
 
-A setting is one (policy, scenario, robot number). All its episodes run under
-``EnvParams.evaluation()``: sensing range 4 m, 300 steps, true-contact collisions, the
-episode ending at the first collision, deterministic (mean) action, and the action scale
-``mu`` the policy was trained with. Reported per setting:
+A setting is one (policy, conditions, scenario, robot number). Its episodes run under
+one of two conditions (:data:`CONDITIONS`):
+
+* ``physical``: ``EnvParams.evaluation()``: sensing range 4 m, 300 steps, true-contact
+  collisions, the episode ending at the first collision, deterministic (mean) action, the
+  action scale ``mu`` the policy was trained with, turn rate bounded on both sides;
+* ``authors``: ``EnvParams.authors()``: the same plus every rule of the simulator the
+  paper's Table III was measured in (one-sided turn clip, 0.01 rounding of the action,
+  of ``(v, omega)`` and of the observation, cones judging the unclipped command,
+  zero-velocity neighbours static, one zero token for an empty neighbourhood, the test
+  scripts' ``mu = 1.0``) and the authors' 9 m square for the random scenario.
+
+Reported per setting (the paper's definitions, ``post_train.py`` of the authors' code):
 
 * ``success_rate``: fraction of episodes in which every robot reached its goal (within
   0.2 m) with no collision before the step limit.
-* ``travel_time_mean`` / ``_std`` (steps of 0.1 s): the step at which the last robot
-  arrived, over the successful episodes only (population std; ``None`` when no episode
-  succeeded).
-* ``avg_speed_mean`` / ``_std`` (m/s): over all episodes, of
-  :attr:`~rvojax.rollout.EpisodeStats.mean_speed`: each robot's mean forward speed
-  ``|v|`` over the steps it was still moving (until it arrived, collided or the episode
-  ended), averaged over the robots of the episode.
+* ``travel_time_mean`` / ``_std`` (steps of 0.1 s): the episode length of the
+  successful episodes (the step at which the last robot arrived; population std;
+  ``None`` when no episode succeeded).
+* ``team_speed_mean`` / ``_std`` (m/s): the paper's average speed, over all episodes, of
+  :attr:`~rvojax.rollout.EpisodeStats.team_speed`: per step the mean ``|v|`` over all
+  robots (those already arrived count 0), averaged over the episode's steps.
+* ``avg_speed_mean`` / ``_std`` (m/s): rvojax's per-robot speed, over all episodes, of
+  :attr:`~rvojax.rollout.EpisodeStats.mean_speed`: each robot's mean forward speed over
+  the steps it was still moving, averaged over the robots of the episode.
 * ``collisions`` / ``timeouts``: number of episodes that ended with a collision / with
   robots still moving at the step limit.
 * ``action_cost_ms``: median wall time of one jitted controller call for ONE environment
@@ -25,8 +36,8 @@ episode ending at the first collision, deterministic (mean) action, and the acti
 
 Seeds: episode ``i`` of a setting resets from
 ``fold_in(fold_in(fold_in(key(seed), scenario_id), robots), i)``, so every policy meets
-the same layouts, a rerun with the same arguments gives the identical table, and adding
-episodes keeps the first ones.
+the same layouts (in both conditions, up to the random square's size), a rerun with the
+same arguments gives the identical table, and adding episodes keeps the first ones.
 """
 
 from __future__ import annotations
@@ -38,6 +49,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rvojax.env import EnvParams
 from rvojax.rollout import EpisodeStats
 from rvojax.scenarios import Layout, Scenario, make_scenario, scenario_names
 from rvojax.validation import ConfigError
@@ -47,17 +59,25 @@ Array = jax.Array
 DEFAULT_SCENARIOS = ("circle", "random")
 DEFAULT_ROBOTS = (6, 10, 14, 16, 20)
 DEFAULT_EPISODES = 100
+CONDITIONS = ("physical", "authors")
+DEFAULT_CONDITIONS = CONDITIONS
+# The authors' random test world samples starts and goals in a 9 m square
+# (``policy_test/policy_test_world.yaml``: ``square: [0, 0, 9, 9]``); the paper says 10 m.
+AUTHORS_RANDOM_SIZE = 9.0
 # Fixed per-scenario stream ids for the episode seeds (never reorder: results depend on them).
 SCENARIO_IDS = {"circle": 0, "random": 1, "corridor": 2}
 OTHER_SCENARIO_ID = 99  # user-built scenarios passed to Evaluator.run under another name
 SUMMARY_KEYS = (
     "policy",
+    "conditions",
     "scenario",
     "robots",
     "episodes",
     "success_rate",
     "travel_time_mean",
     "travel_time_std",
+    "team_speed_mean",
+    "team_speed_std",
     "avg_speed_mean",
     "avg_speed_std",
     "collisions",
@@ -128,15 +148,39 @@ def parse_list(text: str) -> tuple[str, ...]:
     return tuple(items)
 
 
-def build_scenario(name: str, robots: int) -> Scenario:
+def check_conditions(conditions: tuple[str, ...]) -> tuple[str, ...]:
+    """``conditions`` if every name is one of :data:`CONDITIONS` (at least one)."""
+    if not conditions:
+        raise EvaluationError(f"no conditions given; choose from {', '.join(CONDITIONS)}")
+    for name in conditions:
+        if name not in CONDITIONS:
+            raise EvaluationError(
+                f"unknown conditions {name!r}; choose from {', '.join(CONDITIONS)}"
+            )
+    return tuple(conditions)
+
+
+def condition_params(conditions: str, params: EnvParams) -> EnvParams:
+    """The environment parameters of ``conditions`` for a policy evaluated physically
+    with ``params``: ``params`` itself, or :meth:`EnvParams.authors` with its step limit."""
+    if conditions == "physical":
+        return params
+    check_conditions((conditions,))
+    return EnvParams.authors(max_steps=params.max_steps)
+
+
+def build_scenario(name: str, robots: int, conditions: str = "physical") -> Scenario:
     """The named protocol scenario (docs/method.md section 7 defaults) with ``robots``
-    robots."""
+    robots; under the ``authors`` conditions the random square is 9 m."""
     if name not in SCENARIO_IDS:
         raise EvaluationError(
             f"unknown scenario {name!r}; choose from {', '.join(scenario_names())}"
         )
+    options = {}
+    if conditions == "authors" and name == "random":
+        options["size"] = AUTHORS_RANDOM_SIZE
     try:
-        return make_scenario(name, robots)
+        return make_scenario(name, robots, **options)
     except ConfigError as error:
         raise EvaluationError(f"infeasible setting ({name}, {robots} robots): {error}") from error
 
@@ -158,13 +202,11 @@ class SettingResult:
     The protocol's metrics are described in the module docstring. Also:
 
     Attributes:
+      conditions: ``physical`` or ``authors`` (see the module docstring).
       seed, max_steps: the base seed and the step limit.
       mean_length, max_length: episode length (steps), mean and maximum.
       arrived_fraction: robots that reached their goal, over all robots and episodes.
       avg_speed_success_mean: ``avg_speed_mean`` over the successful episodes only.
-      team_speed_mean, team_speed_std: :func:`team_speed` (docs/method.md section 7's
-        wording: robots that already arrived count as standing still until the episode
-        ends), mean/std over all episodes (m/s).
       rollout_s: wall time of the compiled rollout of all episodes (s).
       robot_steps_per_s: simulated robot-steps (robots x steps of every episode until
         it ended) per second of ``rollout_s``: the batched throughput, controller and
@@ -198,8 +240,9 @@ class SettingResult:
     robot_steps_per_s: float
     arrived_fraction: float
     avg_speed_success_mean: float | None
-    team_speed_mean: float | None = None
-    team_speed_std: float | None = None
+    team_speed_mean: float
+    team_speed_std: float
+    conditions: str = "physical"
     draw_s: float = 0.0
     trajectory: dict[str, np.ndarray] | None = dataclasses.field(default=None, repr=False)
 
@@ -214,21 +257,8 @@ class SettingResult:
         return out
 
 
-def team_speed(positions: Array, active: Array, length: Array, dt: float) -> Array:
-    """``(E,)`` docs/method.md section 7's wording of the average speed: per step, the
-    mean speed over ALL robots (those already arrived count as 0), averaged over the
-    episode's steps (m/s). From the recorded ``(E, T + 1, N, 2)`` positions: the path of
-    each robot (chords of its arcs, at most 0.1 % short at 1.5 rad/s) over
-    ``robots x length x dt``."""
-    step = jnp.sqrt(jnp.sum(jnp.diff(positions, axis=1) ** 2, axis=-1))  # (E, T, N)
-    path = jnp.sum(jnp.where(active[:, None, :], step, 0.0), axis=(1, 2))
-    robots = jnp.maximum(jnp.sum(active, axis=1), 1)
-    return path / (robots * jnp.maximum(length, 1) * dt)
-
-
-def summarize(stats: EpisodeStats, team: np.ndarray | None = None) -> dict[str, Any]:
-    """The protocol's metrics of one setting from per-episode statistics (NumPy);
-    ``team`` is :func:`team_speed` per episode (optional)."""
+def summarize(stats: EpisodeStats) -> dict[str, Any]:
+    """The protocol's metrics of one setting from per-episode statistics (NumPy)."""
     success = np.asarray(stats.success, bool)
     travel = np.asarray(stats.travel_steps, np.float64)[success]
     speed = np.asarray(stats.mean_speed, np.float64)
@@ -246,6 +276,6 @@ def summarize(stats: EpisodeStats, team: np.ndarray | None = None) -> dict[str, 
         mean_length=float(np.mean(stats.length)),
         max_length=int(np.max(stats.length)),
         arrived_fraction=float(arrived.sum() / max(arrived.shape[1] * arrived.shape[0], 1)),
-        team_speed_mean=None if team is None else float(np.mean(team)),
-        team_speed_std=None if team is None else float(np.std(team)),
+        team_speed_mean=float(np.mean(stats.team_speed)),
+        team_speed_std=float(np.std(stats.team_speed)),
     )

@@ -17,21 +17,30 @@ import numpy as np
 
 from rvojax.evaluation.paper import PAPER_RESULTS, paper_json
 from rvojax.evaluation.policies import policy_label
-from rvojax.evaluation.protocol import EvaluationError, SettingResult
+from rvojax.evaluation.protocol import CONDITIONS, EvaluationError, SettingResult
 
 Row = dict[str, Any]
 
 TABLE_NOTE = (
+    "Conditions: physical = rvojax's simulator (turn rate bounded on both sides, no "
+    "rounding, the policy's own action scale); authors = the rules of the simulator the "
+    "paper was measured in (one-sided turn clip, 0.01 rounding of action, (v, w) and "
+    "observation, cones on the unclipped command, zero-velocity neighbours static, a zero "
+    "token for an empty neighbourhood, mu = 1.0, random square 9 m; docs/method.md "
+    "section 9). The paper's columns stand beside the authors-conditions columns. "
     "Success: every robot reaches its goal (0.2 m) without a collision (true body "
-    "contact) within the step limit. Travel time: step at which the last robot arrives, "
-    "over successful episodes (population std). Avg speed: per episode, each robot's "
-    "mean |v| over the steps it was moving, averaged over the robots; mean/std over "
-    "all episodes. Team speed (docs/method.md section 7's wording): per step the mean |v| over all "
-    "robots, those already arrived counting 0, averaged over the episode. Action cost: "
-    "median time of one jitted controller call for one "
-    "environment divided by its robot count. Paper numbers: RL-RVO and NH-ORCA from "
-    "Table III of Han et al. (RA-L 2022); 8-robot rows from its Table IV (no std)."
+    "contact) within the step limit. Travel time: episode length of the successful "
+    "episodes (step at which the last robot arrives; population std). Team speed (the "
+    "paper's average speed): per step the mean |v| over all robots, those already arrived "
+    "counting 0, averaged over the episode; mean/std over all episodes. Per-robot speed "
+    "(rvojax's): each robot's mean |v| over the steps it was moving, averaged over the "
+    "robots. Action cost: median time of one jitted controller call for one environment "
+    "divided by its robot count. Paper numbers: RL-RVO and NH-ORCA from Table III of Han "
+    "et al. (RA-L 2022); 8-robot rows from its Table IV (no std)."
 )
+
+# (policy, conditions) column of our results.
+Column = tuple[str, str]
 
 
 def _num(x: float | None, digits: int = 2) -> str:
@@ -54,13 +63,15 @@ def _row(cells: Sequence[str]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
-def _ours(row: Row | None) -> tuple[str, str, str]:
-    """Success, travel time and speed cells of one of our settings ("" when not run)."""
+def _ours(row: Row | None) -> tuple[str, str, str, str]:
+    """Success, travel time, team speed and per-robot speed cells of one of our settings
+    ("" when not run)."""
     if row is None:
-        return "", "", ""
+        return "", "", "", ""
     return (
         _num(row["success_rate"]),
         _pair(row["travel_time_mean"], row["travel_time_std"]),
+        _pair(row.get("team_speed_mean"), row.get("team_speed_std")),
         _pair(row["avg_speed_mean"], row["avg_speed_std"]),
     )
 
@@ -72,14 +83,24 @@ def _papers(ref: Sequence[float] | None) -> tuple[str, str, str]:
     return _paper_success(ref[0]), _pair(ref[1], ref[2]), _pair(ref[3], ref[4])
 
 
+def _label(column: Column, conditions: Sequence[str]) -> str:
+    policy, condition = column
+    return f"`{policy}`" if len(conditions) == 1 else f"`{policy}` {condition}"
+
+
 def _scenario_section(
-    rows: Sequence[Row], by: dict[tuple, Row], policies: Sequence[str], scenario: str, paper: bool
+    rows: Sequence[Row],
+    by: dict[tuple, Row],
+    columns: Sequence[Column],
+    conditions: Sequence[str],
+    scenario: str,
+    paper: bool,
 ) -> list[str]:
     """One scenario's Table III block: rows = robot numbers, column groups success /
-    travel time / speed, ours then the paper's methods."""
+    travel time / team speed (ours, then the paper's methods) and our per-robot speed."""
     robots = sorted({r["robots"] for r in rows if r["scenario"] == scenario})
     refs = [m for m in PAPER_RESULTS if paper and scenario in PAPER_RESULTS[m]]
-    names = [f"`{p}`" for p in policies] + [f"{m} (paper)" for m in refs]
+    names = [_label(c, conditions) for c in columns] + [f"{m} (paper)" for m in refs]
     episodes = sorted({r["episodes"] for r in rows if r["scenario"] == scenario})
     out = [
         f"### {scenario} scenario (sensing range 4 m, "
@@ -87,38 +108,43 @@ def _scenario_section(
         "",
     ]
     header = ["Robots"]
-    for group in ("Success", "Travel time (steps) / std", "Avg speed (m/s) / std"):
+    for group in ("Success", "Travel time (steps) / std", "Team speed (m/s) / std"):
         header += [f"{group}: {n}" for n in names]
+    header += [f"Per-robot speed (m/s) / std: {_label(c, conditions)}" for c in columns]
     out.append(_row(header))
     out.append("|" + "|".join(["---:"] * len(header)) + "|")
     for n in robots:
-        columns = [_ours(by.get((p, scenario, n))) for p in policies]
-        columns += [_papers(PAPER_RESULTS[m][scenario].get(n)) for m in refs]
-        success, travel, speed = zip(*columns, strict=True)
-        out.append(_row([str(n), *success, *travel, *speed]))
+        ours = [_ours(by.get((*c, scenario, n))) for c in columns]
+        papers = [_papers(PAPER_RESULTS[m][scenario].get(n)) for m in refs]
+        success, travel, team, per_robot = zip(*ours, strict=True)
+        cells = [str(n), *success]
+        cells += [p[0] for p in papers] + list(travel) + [p[1] for p in papers]
+        cells += list(team) + [p[2] for p in papers] + list(per_robot)
+        out.append(_row(cells))
     out.append("")
     return out
 
 
 def _failures_section(
-    rows: Sequence[Row], by: dict[tuple, Row], policies: Sequence[str], scenarios: Sequence[str]
+    rows: Sequence[Row],
+    by: dict[tuple, Row],
+    columns: Sequence[Column],
+    conditions: Sequence[str],
+    scenarios: Sequence[str],
 ) -> list[str]:
-    """Collisions, timeouts, team speed and action cost of every setting (ours only)."""
+    """Collisions, timeouts and action cost of every setting (ours only)."""
     out = ["### Failures and cost (ours)", ""]
     header = ["Scenario", "Robots"]
-    for group in ("Collisions", "Timeouts", "Team speed (m/s) / std", "Action cost (ms/robot)"):
-        header += [f"{group}: `{p}`" for p in policies]
+    for group in ("Collisions", "Timeouts", "Action cost (ms/robot)"):
+        header += [f"{group}: {_label(c, conditions)}" for c in columns]
     out.append(_row(header))
     out.append("|" + "|".join(["---"] + ["---:"] * (len(header) - 1)) + "|")
     for scenario in scenarios:
         for n in sorted({r["robots"] for r in rows if r["scenario"] == scenario}):
-            got = [by.get((p, scenario, n)) for p in policies]
+            got = [by.get((*c, scenario, n)) for c in columns]
             cells = [scenario, str(n)]
             cells += [str(r["collisions"]) if r else "" for r in got]
             cells += [str(r["timeouts"]) if r else "" for r in got]
-            cells += [
-                _pair(r.get("team_speed_mean"), r.get("team_speed_std")) if r else "" for r in got
-            ]
             cells += [f"{r['action_cost_ms']:.4f}" if r else "" for r in got]
             out.append(_row(cells))
     out.append("")
@@ -127,16 +153,22 @@ def _failures_section(
 
 def markdown_table(results: Sequence[SettingResult | Row], paper: bool = True) -> str:
     """Paper Table III layout: per scenario, rows = robot numbers, column groups success /
-    travel time (mean/std) / average speed (mean/std), ours beside the paper's RL-RVO and
-    NH-ORCA; then collisions, timeouts and action cost per setting."""
+    travel time (mean/std) / team speed (mean/std), ours (per policy, physical conditions
+    first, then authors) beside the paper's RL-RVO and NH-ORCA, and our per-robot speed;
+    then collisions, timeouts and action cost per setting."""
     rows = [r.to_json() if isinstance(r, SettingResult) else dict(r) for r in results]
+    for r in rows:
+        r.setdefault("conditions", "physical")
     policies = list(dict.fromkeys(r["policy"] for r in rows))
+    conditions = [c for c in CONDITIONS if any(r["conditions"] == c for r in rows)]
+    columns = [(p, c) for c in conditions for p in policies]
+    columns = [c for c in columns if any((r["policy"], r["conditions"]) == c for r in rows)]
     scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
-    by = {(r["policy"], r["scenario"], r["robots"]): r for r in rows}
+    by = {(r["policy"], r["conditions"], r["scenario"], r["robots"]): r for r in rows}
     out = []
     for scenario in scenarios:
-        out += _scenario_section(rows, by, policies, scenario, paper)
-    out += _failures_section(rows, by, policies, scenarios)
+        out += _scenario_section(rows, by, columns, conditions, scenario, paper)
+    out += _failures_section(rows, by, columns, conditions, scenarios)
     out.append(TABLE_NOTE)
     return "\n".join(out) + "\n"
 

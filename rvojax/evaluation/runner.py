@@ -23,6 +23,7 @@ import numpy as np
 from rvojax.env import EnvParams, EnvState, NavigationEnv
 from rvojax.evaluation.policies import EvalPolicy, config_key, resolve_policy
 from rvojax.evaluation.protocol import (
+    DEFAULT_CONDITIONS,
     DEFAULT_EPISODES,
     DEFAULT_ROBOTS,
     DEFAULT_SCENARIOS,
@@ -30,9 +31,9 @@ from rvojax.evaluation.protocol import (
     PaddedScenario,
     SettingResult,
     build_scenario,
+    check_conditions,
     episode_keys,
     summarize,
-    team_speed,
 )
 from rvojax.evaluation.workers import (
     COMPILER_OPTIONS,
@@ -45,7 +46,8 @@ from rvojax.rollout import EpisodeStats, reset_episodes, run_from_states
 from rvojax.scenarios import Scenario
 
 Array = jax.Array
-Plan = list[tuple[str, int, Scenario]]
+# (conditions, scenario name, robots, scenario) of every setting.
+Plan = list[tuple[str, str, int, Scenario]]
 
 # Episode 0's state is kept every this many steps; the action cost is the median over
 # controller calls on those states (ORCA's cost depends on how crowded a state is).
@@ -127,7 +129,7 @@ class Evaluator:
     """Runs settings for one policy, compiling one rollout program per array shape.
 
     Args:
-      policy: the resolved policy.
+      policy: the resolved policy, under its conditions (:meth:`EvalPolicy.under`).
       episodes: episodes per setting.
       seed: base seed (see :func:`~rvojax.evaluation.protocol.episode_keys`).
       record_positions: keep episode 0's trajectory of every setting (for the plots).
@@ -167,13 +169,14 @@ class Evaluator:
         base_key = (policy.program_key, config_key(policy.env_params), policy.kappa, shape)
 
         outputs, rollout_s, compile_s = self._rollout(env, base_key, state, act_keys)
-        stats, positions, snaps, snap_obs, team = outputs
+        stats, positions, snaps, snap_obs = outputs
         stats = jax.device_get(stats)
-        metrics = summarize(stats, np.asarray(team))
+        metrics = summarize(stats)
         per_call, cost_compile_s = self._action_cost(base_key, act_keys, snaps, snap_obs)
         robot_steps = robots * float(np.sum(stats.length))
         return SettingResult(
             policy=policy.name,
+            conditions=policy.conditions,
             scenario=name,
             robots=int(robots),
             action_cost_ms=per_call * 1e3 / robots,
@@ -205,11 +208,11 @@ class Evaluator:
     ) -> tuple[tuple, float, float]:
         """Every episode of the setting in one compiled program.
 
-        Returns ``((stats, positions, snapshots, snapshot_obs, team), rollout_s,
-        compile_s)``: per-episode statistics, episode 0's ``(T + 1, N, 2)`` positions
-        (None unless recording), episode 0's states every :data:`SNAPSHOT_EVERY` steps
-        and their observations, and the ``(E,)`` team speed (m/s); the rollout's wall
-        time and the compilation time (s, 0 when reused).
+        Returns ``((stats, positions, snapshots, snapshot_obs), rollout_s, compile_s)``:
+        per-episode statistics, episode 0's ``(T + 1, N, 2)`` positions (None unless
+        recording), episode 0's states every :data:`SNAPSHOT_EVERY` steps and their
+        observations; the rollout's wall time and the compilation time (s, 0 when
+        reused).
         """
         policy, record = self.policy, self.record_positions
         env_params = policy.env_params
@@ -227,13 +230,12 @@ class Evaluator:
                 obs,
                 state,
                 act_keys,
-                record_positions=True,  # for the team speed; only episode 0's leave
+                record_positions=record,
                 chunk_size=policy.chunk_size,
                 snapshot_every=SNAPSHOT_EVERY,
             )
             snap_obs = observe(snaps.state)
-            team = team_speed(positions, state.active, stats.length, env_params.dt)
-            return stats, positions[0] if record else None, snaps, snap_obs, team
+            return stats, positions[0] if record else None, snaps, snap_obs
 
         rollout, compile_s = compiled(
             ("rollout", *base_key, self.episodes, record, policy.chunk_size, SNAPSHOT_EVERY),
@@ -268,10 +270,13 @@ class Evaluator:
 
 
 def plan_settings(
-    scenarios: Sequence[str], robots: Sequence[int], share_shapes: bool = False
+    scenarios: Sequence[str],
+    robots: Sequence[int],
+    share_shapes: bool = False,
+    conditions: Sequence[str] = ("physical",),
 ) -> Plan:
-    """Every (scenario, robots) setting, validated up front, ordered robot number first
-    so consecutive settings share a compiled program.
+    """Every (conditions, scenario, robots) setting, validated up front, ordered robot
+    number first so consecutive settings share a compiled program.
 
     ``share_shapes`` pads every scenario to the largest obstacle count of the requested
     ones (one program per robot number even with the corridor's walls).
@@ -280,12 +285,14 @@ def plan_settings(
         raise EvaluationError("no scenario given")
     if not robots:
         raise EvaluationError("no robot number given")
-    built = {(s, n): build_scenario(s, n) for n in robots for s in scenarios}
+    conditions = check_conditions(tuple(conditions))
+    keys = [(c, s, n) for n in robots for c in conditions for s in scenarios]
+    built = {k: build_scenario(k[1], k[2], k[0]) for k in keys}
     if share_shapes:
         seg = max(sc.num_segments for sc in built.values())
         disc = max(sc.num_discs for sc in built.values())
         built = {k: PaddedScenario(v, seg, disc) for k, v in built.items()}
-    return [(s, n, built[(s, n)]) for n in robots for s in scenarios]
+    return [(c, s, n, built[(c, s, n)]) for c, s, n in keys]
 
 
 def check_run_arguments(episodes: int, max_steps: int | None) -> None:
@@ -309,6 +316,7 @@ def evaluate(
     progress: bool = False,
     workers: int = 1,
     cache_dir: str | os.PathLike | None = None,
+    conditions: Sequence[str] = DEFAULT_CONDITIONS,
 ) -> list[SettingResult]:
     """Run the protocol for every policy, scenario and robot number.
 
@@ -327,17 +335,20 @@ def evaluate(
         programs). XLA runs these programs on one core, so a second process uses a
         second core. Needs policies given by name; 1 runs everything here.
       cache_dir: persistent compilation cache for the worker processes (None: none).
+      conditions: ``physical`` and/or ``authors`` (see
+        :mod:`rvojax.evaluation.protocol`).
 
     Returns:
-      One :class:`SettingResult` per policy, scenario and robot number, in the order
-      policy, scenario, robots. The numbers do not depend on ``workers``.
+      One :class:`SettingResult` per policy, conditions, scenario and robot number, in
+      that order. The numbers do not depend on ``workers``.
     """
     check_run_arguments(episodes, max_steps)
     resolved = [p if isinstance(p, EvalPolicy) else resolve_policy(p) for p in policies]
     if not resolved:
         raise EvaluationError("no policy given")
     resolved = [p.with_max_steps(max_steps) for p in resolved]
-    plan = plan_settings(scenarios, robots, share_shapes)
+    conditions = check_conditions(tuple(dict.fromkeys(conditions)))
+    plan = plan_settings(scenarios, robots, share_shapes, conditions)
     from tqdm import tqdm
 
     robots = list(dict.fromkeys(robots))
@@ -348,13 +359,24 @@ def evaluate(
         if workers == 1:
             results = _run_plan(resolved, plan, episodes, seed, record_positions, bar)
         else:
-            config = (list(scenarios), episodes, seed, max_steps, record_positions, share_shapes)
+            config = (
+                list(scenarios),
+                episodes,
+                seed,
+                max_steps,
+                record_positions,
+                share_shapes,
+                list(conditions),
+            )
             jobs = [(list(policies), b, config) for b in split_robots(robots, workers)]
             results = run_in_workers(_run_bin, jobs, cache_dir, bar)
     finally:
         bar.close()
-    order = {(p.name, s): i for i, (p, s) in enumerate((p, s) for p in resolved for s in scenarios)}
-    results.sort(key=lambda r: (order[(r.policy, r.scenario)], robots.index(r.robots)))
+    groups = [(p.name, c, s) for p in resolved for c in conditions for s in scenarios]
+    order = {g: i for i, g in enumerate(groups)}
+    results.sort(
+        key=lambda r: (order[(r.policy, r.conditions, r.scenario)], robots.index(r.robots))
+    )
     return results
 
 
@@ -369,18 +391,22 @@ def _run_plan(
     """Every setting of ``plan`` for every policy, in this process; ``bar.update()``
     after each (anything with that method)."""
     results = []
-    initial: dict[tuple[str, int], tuple[EnvState, Array]] = {}
+    initial: dict[tuple[str, int, Scenario], tuple[EnvState, Array]] = {}
     for policy in policies:
-        evaluator = Evaluator(policy, episodes, seed, record_positions)
-        for name, n, scenario in plan:
+        evaluators: dict[str, Evaluator] = {}
+        for conditions, name, n, scenario in plan:
+            if conditions not in evaluators:
+                evaluators[conditions] = Evaluator(
+                    policy.under(conditions), episodes, seed, record_positions
+                )
             if hasattr(bar, "set_description"):
-                bar.set_description(f"{policy.name} {name} {n}")
+                bar.set_description(f"{policy.name} {conditions} {name} {n}")
             draw_s = 0.0
-            if (name, n) not in initial:  # drawn once, shared by the policies
+            if (name, n, scenario) not in initial:  # drawn once, shared by the policies
                 t0 = time.perf_counter()
-                initial[(name, n)] = draw_episodes(name, scenario, n, episodes, seed)
+                initial[(name, n, scenario)] = draw_episodes(name, scenario, n, episodes, seed)
                 draw_s = time.perf_counter() - t0
-            result = evaluator.run(name, scenario, n, initial[(name, n)])
+            result = evaluators[conditions].run(name, scenario, n, initial[(name, n, scenario)])
             result.draw_s = draw_s
             results.append(result)
             bar.update()
@@ -389,7 +415,7 @@ def _run_plan(
 
 def _run_bin(policies: list[str], robots: list[int], config: tuple, bar: Any) -> list:
     """A worker process's share: every setting of ``robots`` for every policy (by name)."""
-    scenarios, episodes, seed, max_steps, record_positions, share_shapes = config
+    scenarios, episodes, seed, max_steps, record_positions, share_shapes, conditions = config
     resolved = [resolve_policy(p).with_max_steps(max_steps) for p in policies]
-    plan = plan_settings(scenarios, robots, share_shapes)
+    plan = plan_settings(scenarios, robots, share_shapes, conditions)
     return _run_plan(resolved, plan, episodes, seed, record_positions, bar)

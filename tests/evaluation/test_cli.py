@@ -27,6 +27,7 @@ pytestmark = pytest.mark.usefixtures("persistent_compilation_cache")
 REPO = Path(__file__).resolve().parents[2]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 TINY = ["--robots", "3", "--episodes", "2", "--max-steps", "120", "--no-cache", "--no-progress"]
+TINY += ["--conditions", "physical"]
 
 
 def run_cli(argv: list[str], capsys) -> tuple[int, str, str]:
@@ -104,14 +105,29 @@ def test_cli_rl_policy_path(smoke_policy, tmp_path, capsys):
     argv += ["--episodes", "2", "--max-steps", "30", "--json", "--no-figures", "--no-cache"]
     status, printed, err = run_cli([*argv, "--out", str(out), "--no-progress"], capsys)
     assert status == 0, err
-    (entry,) = json.loads(printed)["results"]
-    assert entry["policy"] == str(smoke_policy) and entry["episodes"] == 2
-    assert entry["collisions"] + entry["timeouts"] + round(2 * entry["success_rate"]) == 2
+    physical, authors = json.loads(printed)["results"]  # both conditions by default
+    assert (physical["conditions"], authors["conditions"]) == ("physical", "authors")
+    for entry in (physical, authors):
+        assert entry["policy"] == str(smoke_policy) and entry["episodes"] == 2
+        assert entry["collisions"] + entry["timeouts"] + round(2 * entry["success_rate"]) == 2
     data = json.loads((out / "results.json").read_text())
-    # Evaluated with the policy's own action scale and the protocol's other settings.
-    env = data["meta"]["env_params"][str(smoke_policy)]
+    # Physically with the policy's own action scale and the protocol's other settings;
+    # in the authors' conditions with their rules and their test scripts' mu = 1.
+    env = data["meta"]["env_params"][f"{smoke_policy} (physical)"]
     assert env["action_scale"] == 0.7 and env["collision_margin"] == 0.0
     assert env["sensing_range"] == 4.0 and env["max_steps"] == 30
+    assert not env["round_controls"] and not env["turn_clip_upper_only"]
+    env = data["meta"]["env_params"][f"{smoke_policy} (authors)"]
+    assert env["action_scale"] == 1.0 and env["max_steps"] == 30
+    assert env["round_controls"] and env["turn_clip_upper_only"] and env["round_observation"]
+    table = (out / "table.md").read_text()
+    header = next(line for line in table.splitlines() if line.startswith("| Robots"))
+    cells = [c.strip() for c in header.strip("|").split("|")]
+    # The paper's success column stands right after the authors-conditions one.
+    at = cells.index(f"Success: `{smoke_policy}` authors")
+    assert cells[at - 1] == f"Success: `{smoke_policy}` physical"
+    assert cells[at + 1] == "Success: RL-RVO (paper)"
+    assert f"Per-robot speed (m/s) / std: `{smoke_policy}` authors" in cells
 
 
 @pytest.mark.parametrize("as_json", [True, False], ids=["json", "table"])
@@ -192,6 +208,8 @@ BAD_ARGUMENTS = [
     (["--policy", "missing/dir"], "no policy found"),
     (["--scenarios", "maze"], "unknown scenario 'maze'"),
     (["--scenarios", ","], "no scenario given"),
+    (["--conditions", "paper"], "unknown conditions 'paper'"),
+    (["--conditions", ","], "no conditions given"),
     (["--robots", ""], "bad robot number ''"),
     (["--robots", "6,ten"], "bad robot number 'ten'"),
     (["--robots", "6,,10"], "bad robot number ''"),

@@ -17,9 +17,12 @@ REPO = Path(__file__).resolve().parents[2]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-def result(policy: str, scenario: str, robots: int, trajectory=None) -> SettingResult:
+def result(
+    policy: str, scenario: str, robots: int, trajectory=None, conditions="physical"
+) -> SettingResult:
     return SettingResult(
         policy=policy,
+        conditions=conditions,
         scenario=scenario,
         robots=robots,
         episodes=2,
@@ -41,6 +44,8 @@ def result(policy: str, scenario: str, robots: int, trajectory=None) -> SettingR
         robot_steps_per_s=1e4,
         arrived_fraction=0.75,
         avg_speed_success_mean=1.1,
+        team_speed_mean=0.8,
+        team_speed_std=0.1,
         trajectory=trajectory,
     )
 
@@ -82,7 +87,21 @@ def test_metrics_figure_carries_the_papers_reference_curves():
     fig = plot_metrics([result("orca", "circle", 6).to_json()])
     labels = {t.get_text() for t in fig.legends[0].get_texts()}
     assert labels == {"orca", "RL-RVO (paper)", "NH-ORCA (paper)"}
+    speed_axis = fig.axes[2]  # the paper's (team) speed, not the per-robot one
+    assert [float(y) for y in speed_axis.lines[0].get_ydata()] == [0.8]
     plt.close(fig)
+
+
+def test_both_conditions_are_labelled_and_drawn_apart(tmp_path):
+    results = [
+        result("orca", "circle", 6, trajectory(), conditions=c) for c in ("physical", "authors")
+    ]
+    fig = plot_metrics([r.to_json() for r in results])
+    labels = {t.get_text() for t in fig.legends[0].get_texts()}
+    assert {"orca (physical)", "orca (authors)"} <= labels
+    plt.close(fig)
+    names = [p.name for p in write_figures(results, tmp_path, 6)]
+    assert names == ["metrics.png", "trajectories_orca.png", "trajectories_orca-authors.png"]
 
 
 def test_matplotlib_is_a_core_dependency():

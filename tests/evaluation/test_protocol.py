@@ -9,10 +9,12 @@ import jax
 import numpy as np
 import pytest
 
+from rvojax.env import EnvParams
 from rvojax.evaluation import (
     PAPER_RESULTS,
     EvaluationError,
     build_scenario,
+    condition_params,
     episode_keys,
     parse_list,
     parse_robots,
@@ -31,6 +33,7 @@ def test_summarize_definitions():
         length=np.array([80, 100, 30, 300]),
         travel_steps=np.array([80, 100, 0, 0]),
         mean_speed=np.array([1.0, 0.8, 0.5, 0.1]),
+        team_speed=np.array([0.5, 0.25, 0.0, 0.25]),
         arrived=np.array([[1, 1], [1, 1], [0, 0], [1, 0]], bool),
         collided=np.array([[0, 0], [0, 0], [1, 1], [0, 0]], bool),
         arrival_step=np.zeros((4, 2), np.int32),
@@ -43,10 +46,8 @@ def test_summarize_definitions():
     assert m["avg_speed_std"] == pytest.approx(np.std([1.0, 0.8, 0.5, 0.1]))
     assert m["avg_speed_success_mean"] == pytest.approx(0.9)
     assert m["arrived_fraction"] == 5 / 8 and m["max_length"] == 300
-    assert m["team_speed_mean"] is None  # not given
-    team = summarize(stats, np.array([0.5, 0.25, 0.0, 0.25]))
-    assert team["team_speed_mean"] == pytest.approx(0.25)
-    assert team["team_speed_std"] == pytest.approx(np.std([0.5, 0.25, 0.0, 0.25]))
+    assert m["team_speed_mean"] == pytest.approx(0.25)  # over all episodes, as the paper
+    assert m["team_speed_std"] == pytest.approx(np.std([0.5, 0.25, 0.0, 0.25]))
 
 
 def test_parse_and_label():
@@ -78,6 +79,25 @@ def test_build_scenario_names_the_problem():
         build_scenario("maze", 6)
     with pytest.raises(EvaluationError, match="infeasible"):
         build_scenario("random", 70)
+
+
+def test_conditions_pick_the_parameters_and_the_random_square():
+    """The authors' random test world samples a 9 m square
+    (``policy_test/policy_test_world.yaml``: ``square: [0, 0, 9, 9]``); every other
+    scenario and the physical conditions keep the protocol's."""
+    assert build_scenario("random", 10, "authors").size == 9.0
+    assert build_scenario("random", 10, "physical").size == 10.0
+    assert build_scenario("circle", 10, "authors") == build_scenario("circle", 10)
+    points = jax.vmap(build_scenario("random", 20, "authors").sample_points)(
+        jax.random.split(jax.random.key(0), 8)
+    )
+    assert float(np.abs(np.asarray(points)).max()) <= 4.5
+    physical = EnvParams.evaluation(action_scale=0.7, max_steps=50)
+    assert condition_params("physical", physical) is physical
+    authors = condition_params("authors", physical)
+    assert authors == EnvParams.authors(max_steps=50) and authors.action_scale == 1.0
+    with pytest.raises(EvaluationError, match="unknown conditions 'paper'"):
+        condition_params("paper", physical)
 
 
 def test_paper_results_and_their_json_form():

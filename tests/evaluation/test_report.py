@@ -67,19 +67,33 @@ def test_table_shows_our_numbers_beside_the_papers():
         "0.52/0.21",  # NH-ORCA random 20 speed
         "123.46/7.00",
         "0.99/0.05",
-        "| circle | 20 | 3 | 2 | 0.50/0.25 | 0.0123 |",
+        "| circle | 20 | 3 | 2 | 0.0123 |",
     ):
         assert text in table, text
     assert "| 20 | 0.50 | 0.90 | 0.80 | - |" in table  # no success: travel time undefined
     no_paper = markdown_table(rows, paper=False)
-    assert "(paper)" not in no_paper and "| 6 | 0.50 | 123.46/7.00 | 0.99/0.05 |" in no_paper
+    assert "(paper)" not in no_paper
+    # Success, travel time, team speed (the paper's), per-robot speed (ours).
+    assert "| 6 | 0.50 | 123.46/7.00 | 0.50/0.25 | 0.99/0.05 |" in no_paper
 
 
 def test_table_leaves_settings_a_policy_did_not_run_empty():
     rows = [fake_result(robots=6), fake_result(robots=10, policy="desired")]
     table = markdown_table(rows, paper=False)
-    assert "| 6 | 0.50 |  | 123.46/7.00 |  | 0.99/0.05 |  |" in table
-    assert "| circle | 10 |  | 3 |  | 2 |  | 0.50/0.25 |  | 0.0123 |" in table
+    assert "| 6 | 0.50 |  | 123.46/7.00 |  | 0.50/0.25 |  | 0.99/0.05 |  |" in table
+    assert "| circle | 10 |  | 3 |  | 2 |  | 0.0123 |" in table
+
+
+def test_table_puts_the_papers_columns_beside_the_authors_conditions():
+    rows = [
+        fake_result(conditions="physical", success_rate=0.7, team_speed_mean=0.8),
+        fake_result(conditions="authors", success_rate=0.6, team_speed_mean=0.9),
+    ]
+    table = markdown_table(rows)
+    assert "| 6 | 0.70 | 0.60 | 1 | 1 |" in table
+    assert "0.80/0.25 | 0.90/0.25 | 1.09/0.06 |" in table  # team speeds, then RL-RVO's
+    assert "Success: `orca` physical | Success: `orca` authors | Success: RL-RVO" in table
+    assert "Collisions: `orca` physical | Collisions: `orca` authors" in table
 
 
 def test_write_outputs_without_figures(tmp_path):

@@ -55,11 +55,12 @@ def test_metrics_of_straight_runs_match_a_hand_count(ramp_speeds):
     # The simulator (float32) against the hand count (float64): rounding only.
     assert result.avg_speed_mean == pytest.approx(expected, rel=1e-5)
     assert result.avg_speed_std == pytest.approx(0.0, abs=1e-6)
-    # docs/method.md's wording: per step, mean over ALL robots (B stands still after
-    # step 20). From recorded positions (float32 chords): 1e-4.
-    team = (sum(a) + sum(b)) * 0.1 / (2 * 40 * 0.1)
-    assert team == pytest.approx((5.85 + 2.85) / 8.0)
-    assert result.team_speed_mean == pytest.approx(team, rel=1e-4)
+    # The paper's team speed: per step, the mean over ALL robots (B stands still after
+    # step 20), averaged over the 40 steps (float32 sums: 1e-5).
+    team = (sum(a) + sum(b)) / (2 * 40)
+    assert team == pytest.approx((58.5 + 28.5) / 80)
+    assert result.team_speed_mean == pytest.approx(team, rel=1e-5)
+    assert result.team_speed_std == pytest.approx(0.0, abs=1e-6)
     assert result.mean_length == 40.0 and result.arrived_fraction == 1.0
     assert result.episodes == 3 and result.action_cost_ms > 0.0
 
@@ -93,6 +94,7 @@ def test_same_seed_same_results_other_seed_other_layouts():
             max_steps=120,
             workers=workers,
             cache_dir=cache,
+            conditions=["physical"],
         )
         return [{k: v for k, v in r.to_json().items() if k not in TIMING_KEYS} for r in results]
 
@@ -112,6 +114,8 @@ def test_evaluate_checks_its_arguments_before_any_work():
         (dict(max_steps=10**8), "--max-steps 100000000"),
         (dict(scenarios=[]), "no scenario"),
         (dict(robots=[]), "no robot number"),
+        (dict(conditions=[]), "no conditions"),
+        (dict(conditions=["paper"]), "unknown conditions 'paper'"),
     ):
         with pytest.raises(EvaluationError, match=match):
             evaluate(["desired"], **{"scenarios": ["circle"], "robots": [3], **kwargs})
