@@ -20,8 +20,10 @@ from rvojax.ppo import PPOConfig
 from rvojax.reward import RewardParams
 from rvojax.scenarios import (
     MAX_EXTENT,
+    MAX_POOL_SIZE,
     CircleScenario,
     MixtureScenario,
+    PooledScenario,
     RandomScenario,
     Scenario,
 )
@@ -57,6 +59,11 @@ class StageConfig:
         evaluation's virtual radius, so the policy meets the states inside its safety
         margin that it meets when evaluated.
         Its ``action_scale`` must equal ``TrainConfig.env``'s (the policy's ``mu``).
+      layout_pool: if positive, random episodes draw from a
+        :class:`~rvojax.scenarios.PooledScenario` of this many layouts pre-drawn from
+        the random scenario (seed 0; a random square symmetry and fresh headings per
+        episode) instead of running its rejection sampler at every step: the
+        auto-reset then costs a gather (BENCHMARKS.md section 1). 0: the exact sampler.
     """
 
     num_robots: int = 10
@@ -70,6 +77,7 @@ class StageConfig:
     num_envs: int | None = None
     lr_scale: float = 1.0
     env: EnvParams | None = None
+    layout_pool: int = 0
 
     def __post_init__(self) -> None:
         o = "StageConfig"
@@ -86,6 +94,7 @@ class StageConfig:
         check_range(o, "circle_radius", self.circle_radius, 0.0, MAX_EXTENT, low_open=True)
         check_range(o, "position_jitter", self.position_jitter, 0.0, MAX_EXTENT)
         check_range(o, "random_size", self.random_size, 0.0, MAX_EXTENT, low_open=True)
+        check_range(o, "layout_pool", self.layout_pool, 0, MAX_POOL_SIZE, integer=True)
         if self.env is not None and not isinstance(self.env, EnvParams):
             raise ConfigError(f"{o}.env must be EnvParams or None, got {type(self.env).__name__}")
         # Building the scenario validates its geometry at construction time.
@@ -116,6 +125,8 @@ class StageConfig:
         if self.random_fraction <= 0.0:
             return circle
         random = RandomScenario(num_robots=self.num_robots, size=self.random_size)
+        if self.layout_pool > 0:
+            random = PooledScenario(random, size=self.layout_pool)
         if self.random_fraction >= 1.0:
             return random
         return MixtureScenario((circle, random), (1.0 - self.random_fraction, self.random_fraction))
@@ -307,6 +318,38 @@ class TrainConfig:
         """PPO iterations of the whole run, every candidate counted."""
         return sum(leg.end(self.stages) - leg.start for leg in self.legs)
 
+    def extended(self, iterations: int = 0, max_minutes: float | None = None) -> TrainConfig:
+        """This run made longer: ``iterations`` more for its last stage and, if given, a
+        new wall-time limit ``max_minutes`` (over all its sessions). Nothing else changes:
+        the learning-rate schedule keeps its length ``ppo.total_iterations`` (past it the
+        rate stays at its final value), so the first iterations are the same floats.
+
+        (Candidate selection never trains the last stage: the added iterations go to the
+        one learner that trains it.)
+
+        Raises:
+          ConfigError: a negative or huge count, or a bad ``max_minutes``.
+        """
+        check_range("TrainConfig.extended", "iterations", iterations, 0, 10**7, integer=True)
+        stages = self.stages
+        if iterations:
+            last = stages[-1]
+            longer = dataclasses.replace(last, iterations=last.iterations + iterations)
+            stages = (*stages[:-1], longer)
+        minutes = self.max_minutes if max_minutes is None else max_minutes
+        return dataclasses.replace(self, stages=stages, max_minutes=minutes)
+
+    def continues(self, recorded: TrainConfig) -> bool:
+        """Whether this config can resume a run written with ``recorded``: the same, or
+        :meth:`extended` from it (a longer last stage, another wall-time limit)."""
+        if len(self.stages) != len(recorded.stages):
+            return False
+        extra = self.stages[-1].iterations - recorded.stages[-1].iterations
+        if extra < 0:
+            return False
+        unlimited = lambda config: dataclasses.replace(config, max_minutes=None)
+        return unlimited(self) == unlimited(recorded.extended(extra))
+
 
 def default_config(**overrides: Any) -> TrainConfig:
     """rvojax's fast preset (what ``python train.py`` runs). One long function on
@@ -320,9 +363,15 @@ def default_config(**overrides: Any) -> TrainConfig:
     robots in 16 environments at half the learning rate, trained with the evaluation's
     safety margin, paid for by skipping minibatches of idle robot slots; validation (100
     episodes) and the kept policies use a moving average of the parameters; three
-    candidate learners run stages 1-2 and the best by validation trains stage 3. On the
-    2-core reference machine the 60-minute cap ends the run at about iteration 4,000 of
-    6,700 (1,300 of them in stage 3).
+    candidate learners run stages 1-2 and the best by validation trains stage 3.
+
+    The run is a fixed number of iterations (3 x 900 for the candidates, then 1,000 of
+    stage 3: 3,700), never a wall-time cap, so a slow or loaded machine trains the same
+    floats. The learning-rate schedule anneals over 4,900 iterations, the length the
+    shipped policy was trained with (its best checkpoint is iteration 2,800, stage-3
+    iteration 100, and it stayed the best over 1,200 more), so the first 3,700 iterations
+    are exactly that run's; ``python train.py --resume DIR --extend-iterations N``
+    continues stage 3.
     """
     train_env = EnvParams.train(
         reset_on_collision=False,
@@ -346,7 +395,7 @@ def default_config(**overrides: Any) -> TrainConfig:
         StageConfig(
             num_robots=20,
             min_robots=10,
-            iterations=4000,
+            iterations=1000,
             lr_scale=0.5,
             env=stage3_env,
             # Twice the batch once the crowd is large: the 20-robot validation rises in
@@ -364,7 +413,7 @@ def default_config(**overrides: Any) -> TrainConfig:
         critic_lr=1e-3,
         encoder_lr=1e-3,
         anneal_lr=True,
-        total_iterations=sum(stage.iterations for stage in stages),
+        total_iterations=4900,
         target_kl=0.02,
         max_grad_norm=0.5,
         # Validation scores, and the run keeps, a moving average of the parameters over
@@ -385,7 +434,6 @@ def default_config(**overrides: Any) -> TrainConfig:
         # end of stage 2 predicts its final rank; stages 1-2 cost about 7.5 minutes per
         # candidate on 2 cores (docs/experiments.md has the runs behind this choice).
         selection=SelectionConfig(candidates=3, stages=2),
-        max_minutes=60.0,
     )
     values.update(overrides)
     return TrainConfig(**values)

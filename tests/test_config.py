@@ -16,6 +16,7 @@ from rvojax import (
     CorridorScenario,
     EnvParams,
     MixtureScenario,
+    PooledScenario,
     RandomScenario,
     RewardParams,
 )
@@ -32,6 +33,7 @@ from rvojax.config import (
     smoke_config,
 )
 from rvojax.networks import NetworkConfig
+from rvojax.policy import read_policy
 from rvojax.ppo import PPOConfig
 from rvojax.serialization import from_dict, to_dict
 
@@ -79,14 +81,21 @@ def test_default_and_smoke_presets():
     default = default_config()
     assert default.ppo.update_mode == "joint" and default.ppo.normalize_advantages
     assert default.ppo.bootstrap_truncation
-    # Three candidates (seeds 0-2) through stages 1-2, the chosen one through stage 3;
-    # each learner's learning-rate schedule spans its own 4,900 iterations.
+    # Three candidates (seeds 0-2) through stages 1-2, the chosen one through stage 3: a
+    # fixed 3,700 iterations, no wall-time cap; each learner's learning-rate schedule
+    # spans 4,900 iterations (the shipped policy's run), of which it runs 1,900.
     assert (default.seed, default.selection) == (0, SelectionConfig(candidates=3, stages=2))
     per_learner = sum(s.iterations for s in default.stages)
-    assert default.ppo.total_iterations == per_learner
+    assert per_learner == 1900 and default.ppo.total_iterations == 4900
     selection = sum(s.iterations for s in default.stages[:2])
-    assert default.total_iterations == per_learner + 2 * selection
-    assert default.max_minutes is not None and default.max_minutes > 0
+    assert default.total_iterations == per_learner + 2 * selection == 3700
+    assert default.max_minutes is None
+    # The shipped policy's config is this preset with a 4,000-iteration stage 3 and a
+    # 60-minute cap: the same floats for the 3,700 iterations both run.
+    shipped = read_policy("default")[1]
+    assert default.continues(dataclasses.replace(default, max_minutes=60.0))
+    assert shipped.continues(default) and shipped.extended(0) == shipped
+    assert dataclasses.replace(default.extended(3000), max_minutes=60.0) == shipped
     # The last stage observes with the evaluation's virtual radius but still counts a
     # collision at the training distance, so it visits states inside its safety margin.
     last = default.stages[-1].env_params(default.env)
@@ -112,6 +121,13 @@ def test_stage_scenarios():
     assert isinstance(mixed, MixtureScenario)
     assert [type(s) for s in mixed.scenarios] == [CircleScenario, RandomScenario]
     assert [float(w) for w in mixed.probabilities] == pytest.approx([0.75, 0.25])
+    # A layout pool wraps only the random member (drawn lazily: nothing is drawn here).
+    assert StageConfig().layout_pool == 0
+    pooled = StageConfig(num_robots=4, random_fraction=1.0, layout_pool=64).scenario()
+    assert pooled == PooledScenario(RandomScenario(num_robots=4), size=64)
+    mixed = StageConfig(num_robots=4, random_fraction=0.25, layout_pool=64).scenario()
+    assert [type(s) for s in mixed.scenarios] == [CircleScenario, PooledScenario]
+    assert StageConfig(layout_pool=64).scenario() == StageConfig().scenario()  # circle only
 
 
 def test_stage_ppo_overrides():
@@ -223,6 +239,9 @@ def test_selection_needs_a_stage_after_it():
         (dict(min_robots=0), "min_robots"),
         (dict(num_robots=4, min_robots=5), "min_robots"),
         (dict(random_fraction=0.5, random_size=-1.0), "size"),
+        (dict(layout_pool=-1), r"StageConfig\.layout_pool"),
+        (dict(layout_pool=2.5), r"StageConfig\.layout_pool"),
+        (dict(layout_pool=10**6), r"StageConfig\.layout_pool"),
     ],
 )
 def test_stage_config_validation(kwargs, pattern):

@@ -82,6 +82,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_config_flags(parser)
     parser.add_argument(
+        "--extend-iterations",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="with --resume: train the run's last stage N iterations longer (also a "
+        "finished run; the learning-rate schedule keeps its length, so the iterations "
+        "already run are unchanged)",
+    )
+    parser.add_argument(
         "--max-iterations",
         type=_positive_int,
         default=None,
@@ -115,7 +124,9 @@ def _add_config_flags(parser: argparse.ArgumentParser) -> None:
         "--max-minutes",
         type=float,
         default=None,
-        help="stop after this wall time, saving a checkpoint (preset value)",
+        help="stop after this wall time over all sessions of the run, saving a checkpoint "
+        "(preset value: none; the default preset runs a fixed number of iterations); with "
+        "--resume: the run's new limit, e.g. to continue a run its old limit stopped",
     )
     parser.add_argument(
         "--num-envs", type=int, default=None, help="environments stepped in parallel (preset value)"
@@ -157,17 +168,24 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 def resolve(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
     """The config and run directory the flags ask for (a resumed run's stored config)."""
     if not args.resume:
+        if args.extend_iterations is not None:
+            raise ConfigError("--extend-iterations continues a run: use it with --resume DIR")
         config = config_from_args(args)
         return config, Path(args.out or f"runs/{config.name}")
+    fixed = [flag for flag, _ in CONFIG_FLAGS if flag != "max_minutes"]
     changed = [
         f"--{k.replace('_', '-')}"
-        for k in ("preset", *(flag for flag, _ in CONFIG_FLAGS), "out")
+        for k in ("preset", *fixed, "out")
         if getattr(args, k) is not None
     ] + (["--set"] if args.overrides else [])
     if changed:
-        raise ConfigError(f"--resume uses the stored config; drop {', '.join(changed)}")
+        raise ConfigError(
+            f"--resume uses the stored config (only --extend-iterations and --max-minutes "
+            f"may change it); drop {', '.join(changed)}"
+        )
     run_dir = Path(args.resume)
-    return stored_config(run_dir), run_dir
+    config = stored_config(run_dir)
+    return config.extended(args.extend_iterations or 0, args.max_minutes), run_dir
 
 
 def _run(args: argparse.Namespace, config: TrainConfig, run_dir: Path) -> TrainResult:

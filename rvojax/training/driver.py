@@ -140,17 +140,40 @@ def _open(run: RunDirectory, config: TrainConfig, resume: bool, log) -> _Start:
         drop_records_after(run.metrics, progress.iteration)
     with writing(run.candidates):
         selection.drop_candidates_from(run.candidates, len(progress.candidate_scores))
+    recorded = config_from_record(record, str(run.checkpoints))
+    if recorded != config:  # extended (--extend-iterations, --max-minutes)
+        run.write_config(config)
+        _reopen_last_leg(config, recorded, progress, log)
     if progress.at_leg_boundary:
         return _Start(progress, None, state.train_state, state.env_steps, step)
     return _Start(progress, runner=state, last_checkpoint=step)
 
 
+def _reopen_last_leg(
+    config: TrainConfig, recorded: TrainConfig, progress: RunProgress, log
+) -> None:
+    """A finished run given more iterations goes on inside its last leg, from the
+    runner it ended with (environments included), as if it had never stopped."""
+    legs = config.legs
+    if progress.leg == len(legs) and progress.iteration < config.total_iterations:
+        last = legs[-1]
+        progress.leg = len(legs) - 1
+        progress.leg_iteration = recorded.legs[-1].end(recorded.stages) - last.start
+    more = config.total_iterations - recorded.total_iterations
+    limit = "none" if config.max_minutes is None else f"{config.max_minutes:g} min in all"
+    log(
+        f"extended: {more} more iterations ({config.total_iterations} in all); wall-time "
+        f"limit {limit}"
+    )
+
+
 def _template_for(config: TrainConfig, run: RunDirectory, record: dict[str, Any]) -> Runner:
     """A Runner shaped like the one a checkpoint ``record`` was saved with."""
-    if config_from_record(record, str(run.checkpoints)) != config:
+    if not config.continues(config_from_record(record, str(run.checkpoints))):
         raise CheckpointError(
             f"{run.path}: the checkpoint was written by a different config; resume with "
-            "the stored config (python train.py --resume DIR, without other options)"
+            "the stored config (python train.py --resume DIR, optionally with "
+            "--extend-iterations or --max-minutes)"
         )
     try:
         leg = _saved_leg(config, RunProgress.from_record(record))

@@ -98,7 +98,9 @@ BAD_INPUTS = [
     (["--resume", "{d}/config-only", "--preset", "smoke"], "drop --preset"),
     (["--resume", "{d}/config-only", "--num-envs", "8"], "drop --num-envs"),
     (["--resume", "{d}/config-only", "--rollout-steps", "8"], "drop --rollout-steps"),
-    (["--resume", "{d}/config-only", "--max-minutes", "5"], "drop --max-minutes"),
+    (["--resume", "{d}/config-only", "--max-minutes", "nan"], "TrainConfig.max_minutes"),
+    (["--resume", "{d}/config-only", "--extend-iterations", "0"], "must be a positive integer"),
+    (["--extend-iterations", "5"], "use it with --resume DIR"),
     (["--resume"], "argument --resume: expected one argument"),
 ]
 
@@ -138,6 +140,7 @@ EXPECTED_FLAGS = {
     "--num-envs",
     "--rollout-steps",
     "--set",
+    "--extend-iterations",
     "--max-iterations",
     "--print-config",
     "--no-progress",

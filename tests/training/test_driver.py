@@ -167,6 +167,41 @@ def test_time_limit_stops_with_a_checkpoint(runs, h):
     assert read_policy(run / "final")[2]["stopped_early"]
 
 
+def test_a_finished_run_extended_equals_the_longer_run(reference, runs, h):
+    """``--resume --extend-iterations 2`` of the finished smoke run goes on inside its last
+    stage, from the environments it ended with: the same floats as one uninterrupted run
+    whose last stage is 2 iterations longer (the schedule's length is kept)."""
+    base = smoke_config()
+    longer = base.extended(2)
+    assert longer.total_iterations == base.total_iterations + 2
+    assert longer.ppo == base.ppo and longer.continues(base) and not base.continues(longer)
+    straight = runs / "longer"
+    train(longer, straight, progress=False, log=quiet)
+    extended = runs / "extended"
+    shutil.copytree(reference[0], extended)
+    code, out, err = h.run_main(["--resume", extended, "--extend-iterations", "2", "--no-progress"])
+    assert code == 0, err
+    assert "extended: 2 more iterations (6 in all)" in out and "finished after 6" in out
+    h.assert_same_run(extended, straight)
+    assert read_policy(extended / "final")[1] == longer  # config.json and policies: longer
+    assert json.loads((extended / "config.json").read_text())["stages"][1]["iterations"] == 4
+
+
+def test_a_capped_run_continues_with_a_new_limit(reference, runs, h):
+    """A run its wall-time limit stopped resumes with ``--max-minutes`` (its new limit)
+    and ends exactly as the run that never stopped."""
+    run = runs / "capped"
+    code, out, err = h.run_main([*h.SMOKE, "--out", run, "--max-minutes", "1e-6"])
+    assert code == 0 and "time limit" in out, err
+    code, out, err = h.run_main(["--resume", run, "--no-progress"])  # the old limit: spent
+    assert code == 0 and "stopped after 2 iterations" in out, err
+    code, out, err = h.run_main(["--resume", run, "--max-minutes", "600", "--no-progress"])
+    assert code == 0 and "finished after 4 iterations" in out, err
+    assert "wall-time limit 600 min in all" in out
+    h.assert_same_params(h.final_params(run), h.final_params(reference[0]))
+    h.assert_same_history(run, reference[0])
+
+
 def test_resume_of_a_record_that_counts_stages(reference, runs, stopped_at_boundary, h):
     """Checkpoints written before candidate selection recorded ``stage`` and
     ``stage_iteration`` (then the same as legs); they still resume bit-exactly."""
