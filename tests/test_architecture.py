@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import ast
 import importlib
+import re
 from pathlib import Path
 
 import pytest
@@ -16,8 +17,10 @@ PACKAGE = Path(rvojax.__file__).parent
 # Lower layers never import higher ones. A new module must be placed here.
 LAYERS = {
     "rvojax.validation": 0,
+    "rvojax.rules": 0,
     "rvojax.serialization": 0,
     "rvojax.geometry": 0,
+    "rvojax.runtime": 0,
     "rvojax.kinematics": 1,
     "rvojax.observation": 1,
     "rvojax.reward": 1,
@@ -31,6 +34,7 @@ LAYERS = {
     "rvojax.config": 4,
     "rvojax.policy": 5,
     "rvojax.rendering": 5,
+    "rvojax.figures": 5,
     "rvojax.training": 6,
     "rvojax.evaluation": 6,
     "rvojax.export": 6,
@@ -157,3 +161,21 @@ def test_package_entry_points(module, names):
     loaded = importlib.import_module(module)
     missing = [n for n in names if not hasattr(loaded, n)]
     assert not missing, f"{module} lacks {missing}"
+
+
+def test_the_lock_file_pins_every_dependency():
+    """``requirements-lock.txt`` pins (``==``) every dependency pyproject.toml names, core
+    and test extra, so the README's exact-reproduction command installs all of them."""
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
+    root = PACKAGE.parent
+    project = tomllib.loads((root / "pyproject.toml").read_text())["project"]
+    wanted = project["dependencies"] + project["optional-dependencies"]["test"]
+    name = lambda spec: re.split(r"[<>=!~\[ ;]", spec, maxsplit=1)[0].lower().replace("_", "-")
+    pinned = {}
+    for line in (root / "requirements-lock.txt").read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            package, _, version = line.partition("==")
+            assert version, f"not pinned: {line!r}"
+            pinned[package.lower()] = version
+    missing = sorted({name(spec) for spec in wanted} - set(pinned))
+    assert not missing, f"requirements-lock.txt lacks {missing}"

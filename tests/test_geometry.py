@@ -3,6 +3,7 @@ and plain numpy trigonometry (never the closed forms the module uses)."""
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -15,25 +16,30 @@ from hypothesis import strategies as st
 from rvojax import geometry as geo
 
 # ---------------------------------------------------------------------------------------
-# Jitted entry points, one compile per module (fixed shapes across examples).
+# Jitted entry points, one compile per module (fixed shapes across examples). They run for
+# microseconds: compiled without LLVM's optimisation passes (the same XLA graph, faster
+# to compile).
 # ---------------------------------------------------------------------------------------
-_disc_cone = jax.jit(geo.disc_cone)
-_segment_cone = jax.jit(geo.segment_cone)
-_disc_time = jax.jit(geo.disc_collision_time)
-_segment_time = jax.jit(geo.segment_collision_time)
-_point_segment = jax.jit(geo.point_segment_distance)
-_closest = jax.jit(geo.closest_point_on_segment)
-_clip = jax.jit(geo.clip_segment_to_disc)
-_wrap = jax.jit(geo.wrap_angle)
+quick_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
+_disc_cone = quick_jit(geo.disc_cone)
+_segment_cone = quick_jit(geo.segment_cone)
+_disc_time = quick_jit(geo.disc_collision_time)
+_segment_time = quick_jit(geo.segment_collision_time)
+_point_segment = quick_jit(geo.point_segment_distance)
+_closest = quick_jit(geo.closest_point_on_segment)
+_clip = quick_jit(geo.clip_segment_to_disc)
+_wrap = quick_jit(geo.wrap_angle)
 
 
-@jax.jit
-def _disc_in_cone(velocity, apex, relative_position, combined_radius):
+def disc_in_cone(velocity, apex, relative_position, combined_radius):
     left, right = geo.disc_cone(relative_position, combined_radius)
     return geo.in_cone(velocity, apex, left, right)
 
 
-@jax.jit
+_disc_in_cone = quick_jit(disc_in_cone)
+
+
+@quick_jit
 def _segment_in_cone(velocity, position, start, end, radius):
     left, right = geo.segment_cone(position, start, end, radius)
     return geo.in_cone(velocity, jnp.zeros(2), left, right)
@@ -454,14 +460,14 @@ def test_functions_broadcast_over_leading_axes():
     p = rng.uniform(-3, 3, (3, 4, 2)).astype(np.float32)
     v = rng.uniform(-1, 1, (3, 4, 2)).astype(np.float32)
     r = np.full((3, 4), 0.5, np.float32)
-    batched = np.asarray(geo.disc_collision_time(f32(p), f32(v), f32(r)))
+    batched = np.asarray(_disc_time(f32(p), f32(v), f32(r)))
     assert batched.shape == (3, 4)
     single = [
-        [float(geo.disc_collision_time(f32(p[i, j]), f32(v[i, j]), 0.5)) for j in range(4)]
+        [float(_disc_time(f32(p[i, j]), f32(v[i, j]), f32(0.5))) for j in range(4)]
         for i in range(3)
     ]
     np.testing.assert_allclose(batched, single, rtol=1e-6)
-    left, right = geo.disc_cone(f32(p), f32(r))
+    left, right = _disc_cone(f32(p), f32(r))
     assert left.shape == right.shape == (3, 4, 2)
 
 
@@ -484,13 +490,13 @@ _DEGENERATE_DISC = [
 ]
 
 
-@jax.jit
+@quick_jit
 def _disc_grads(p, v, r):
     """The three gradients of the disc test, one compiled program for every case."""
     return (
         jax.grad(lambda *a: _finite_sum(geo.disc_collision_time(*a)), argnums=(0, 1, 2))(p, v, r),
         jax.grad(lambda p, r: jnp.sum(jnp.stack(geo.disc_cone(p, r))), argnums=(0, 1))(p, r),
-        jax.grad(lambda v, p, r: jnp.sum(_disc_in_cone(v, _ZERO, p, r) * v), argnums=(0, 1, 2))(
+        jax.grad(lambda v, p, r: jnp.sum(disc_in_cone(v, _ZERO, p, r) * v), argnums=(0, 1, 2))(
             v, p, r
         ),
     )
@@ -513,7 +519,7 @@ _DEGENERATE_SEGMENT = [
 ]
 
 
-@jax.jit
+@quick_jit
 def _segment_grads(p, v, a, b, r):
     """The segment test's gradients and its cone, one compiled program for every case."""
     return (
@@ -539,7 +545,15 @@ def test_segment_gradients_finite(args):
 
 
 def test_norm_unit_wrap_gradients_finite_at_zero():
-    assert _all_finite(jax.grad(geo.norm)(_ZERO))
-    assert _all_finite(jax.grad(lambda x: jnp.sum(geo.safe_unit(x)))(_ZERO))
-    assert _all_finite(jax.grad(lambda t: _finite_sum(geo.inverse_collision_time(t)))(f32(np.inf)))
-    assert float(jax.grad(geo.wrap_angle)(f32(np.pi))) == pytest.approx(1.0)
+    @quick_jit
+    def grads(zero, inf, pi):  # one program
+        return (
+            jax.grad(geo.norm)(zero),
+            jax.grad(lambda x: jnp.sum(geo.safe_unit(x)))(zero),
+            jax.grad(lambda t: _finite_sum(geo.inverse_collision_time(t)))(inf),
+            jax.grad(geo.wrap_angle)(pi),
+        )
+
+    norm, unit, inverse, wrap = grads(_ZERO, f32(np.inf), f32(np.pi))
+    assert _all_finite(norm) and _all_finite(unit) and _all_finite(inverse)
+    assert float(wrap) == pytest.approx(1.0)

@@ -32,9 +32,10 @@ from rvojax.baselines.nh_orca import speed_polygon, trackable_speed, tracking_er
 from rvojax.baselines.orca import Lines, orca_lines  # noqa: E402
 from rvojax.rollout import run_episodes  # noqa: E402
 
-# The float32 parity tests compile as the library runs (XLA's FMAs matter there); the
-# other programs run for milliseconds: compiled without LLVM's optimisation passes (the
-# same XLA graph, about half the compile time).
+# The parity tests compile as the library runs (XLA's FMAs matter there, and the
+# float64 trajectories run long enough for optimised code to pay); the other programs
+# run for milliseconds: compiled without LLVM's optimisation passes (the same XLA graph,
+# about half the compile time).
 quick_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
 
 N_MAX, S_MAX = 20, 3
@@ -371,7 +372,7 @@ def test_trajectories_match_rvo2_in_float64():
             return jax.lax.scan(step, init, None, length=steps)[1]
 
         arrays = [np.stack([s[i] for s in scenarios]).astype(np.float64) for i in range(3)]
-        ours = np.asarray(quick_jit(jax.vmap(trajectory))(*arrays, segment, mask))
+        ours = np.asarray(jax.jit(jax.vmap(trajectory))(*arrays, segment, mask))
         assert ours.dtype == np.float64
     error = max(np.abs(ours[k] - reference[k]).max() for k in range(count))
     assert error <= 1e-3, f"max trajectory deviation {error} m"
