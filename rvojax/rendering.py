@@ -91,8 +91,10 @@ def _plot_policy_metric(
     key: str,
     std_key: str | None,
     colors: np.ndarray,
+    styles: Mapping[str, Mapping[str, Any]],
 ) -> None:
-    """One line per policy of metric ``key`` over the robot numbers (std as a band)."""
+    """One line per policy of metric ``key`` over the robot numbers (std as a band);
+    ``styles[policy]`` overrides the line's matplotlib style."""
     for p, policy in enumerate(policies):
         rs = sorted(
             (r for r in results if r["policy"] == policy and r["scenario"] == scenario),
@@ -102,10 +104,11 @@ def _plot_policy_metric(
             continue
         x = np.array([r["robots"] for r in rs])
         y = np.array([_finite(r[key]) for r in rs])
-        ax.plot(x, y, marker="o", color=colors[p], label=policy, linewidth=2)
+        style = {"marker": "o", "color": colors[p], "linewidth": 2, **styles.get(policy, {})}
+        ax.plot(x, y, label=policy, **style)
         if std_key is not None:
             s = np.array([_finite(r[std_key]) for r in rs])
-            ax.fill_between(x, y - s, y + s, color=colors[p], alpha=0.15, linewidth=0)
+            ax.fill_between(x, y - s, y + s, color=style["color"], alpha=0.15, linewidth=0)
 
 
 def _plot_paper_metric(
@@ -150,6 +153,7 @@ def plot_metrics(
     path: PathLike | None = None,
     paper: PaperTable | None = None,
     dpi: int = 120,
+    styles: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> Figure | Path:
     """Success rate, travel time and average speed versus robot number.
 
@@ -167,10 +171,13 @@ def plot_metrics(
         ``results.json``'s ``paper``); default: no reference lines.
         :func:`rvojax.evaluation.figures.plot_metrics` passes the paper's.
       dpi: resolution of the PNG.
+      styles: ``{policy: matplotlib line style}`` overriding a policy's colour, line
+        style or marker (e.g. one colour per method, dashed for a second condition).
 
     Returns:
       The written path, or the figure when ``path`` is None.
     """
+    styles = styles or {}
     paper_rows = _paper_rows(paper)
     policies = list(dict.fromkeys(r["policy"] for r in results))
     scenarios = list(dict.fromkeys(r["scenario"] for r in results))
@@ -184,7 +191,7 @@ def plot_metrics(
             xs_all |= set(table.get(scenario, {}))
         for col, (key, std_key, label) in enumerate(_METRICS):
             ax = axes[row, col]
-            _plot_policy_metric(ax, results, policies, scenario, key, std_key, colors)
+            _plot_policy_metric(ax, results, policies, scenario, key, std_key, colors, styles)
             _plot_paper_metric(ax, paper_rows, scenario, col)
             if key == "success_rate":
                 ax.set_ylim(-0.03, 1.03)

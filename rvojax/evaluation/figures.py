@@ -10,6 +10,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from rvojax import rendering
 from rvojax.evaluation.paper import PAPER_RESULTS
 from rvojax.evaluation.policies import policy_label
@@ -31,13 +33,32 @@ def _plotted(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def _styles(records: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """One colour per policy, solid for the physical conditions and dashed with square
+    markers for the authors', keyed by the labels :func:`_plotted` gives."""
+    if len({r.get("conditions", "physical") for r in records}) < 2:
+        return {}
+    import matplotlib.pyplot as plt
+
+    policies = list(dict.fromkeys(r["policy"] for r in records))
+    colors = plt.get_cmap("tab10")(np.arange(len(policies)) % 10)
+    styles = {}
+    for p, policy in enumerate(policies):
+        styles[f"{policy} (physical)"] = {"color": colors[p]}
+        styles[f"{policy} (authors)"] = {"color": colors[p], "linestyle": "--", "marker": "s"}
+    return styles
+
+
 def plot_metrics(
     records: Sequence[Mapping[str, Any]], path: str | Path | None = None, dpi: int = 120
 ) -> Any:
     """:func:`rvojax.rendering.plot_metrics` of success, travel time and the paper's
     (team) speed, with the paper's RL-RVO and NH-ORCA curves
-    (:data:`~rvojax.evaluation.paper.PAPER_RESULTS`) as references."""
-    return rendering.plot_metrics(_plotted(records), path, paper=PAPER_RESULTS, dpi=dpi)
+    (:data:`~rvojax.evaluation.paper.PAPER_RESULTS`) as references; a policy's two
+    conditions share its colour (authors' dashed)."""
+    return rendering.plot_metrics(
+        _plotted(records), path, paper=PAPER_RESULTS, dpi=dpi, styles=_styles(records)
+    )
 
 
 def write_figures(

@@ -99,6 +99,9 @@ def test_both_conditions_are_labelled_and_drawn_apart(tmp_path):
     fig = plot_metrics([r.to_json() for r in results])
     labels = {t.get_text() for t in fig.legends[0].get_texts()}
     assert {"orca (physical)", "orca (authors)"} <= labels
+    physical, authors = fig.axes[0].lines[:2]  # one colour per method, authors' dashed
+    assert tuple(physical.get_color()) == tuple(authors.get_color())
+    assert (physical.get_linestyle(), authors.get_linestyle()) == ("-", "--")
     plt.close(fig)
     names = [p.name for p in write_figures(results, tmp_path, 6)]
     assert names == ["metrics.png", "trajectories_orca.png", "trajectories_orca-authors.png"]
