@@ -1,5 +1,5 @@
 """Deployment latency: one robot's complete control action with the NumPy runtime, and
-the StableHLO artifact on a batch of 20 robots.
+the StableHLO artifact and the ONNX model on a batch of 20 robots.
 
 For each network size (the shipped ``default`` policy, GRU 64 / MLP 128-128, and a
 paper-sized network, GRU 256 / MLP 256-256, with random parameters) the policy is
@@ -14,6 +14,9 @@ exported (``rvojax.export``) to a temporary directory, then:
   process was preempted: on a shared machine it tells the work from the waiting).
 * ``stablehlo_batch20_median_ms`` / ``_p99_ms``: ``jax.export.deserialize(...).call`` on
   20 observations (the network only), results copied back to NumPy.
+* ``onnx_batch1_median_ms`` / ``onnx_batch20_median_ms`` (and ``_p99_ms``): ONNX
+  Runtime on ``act.onnx`` (``--onnx`` export), one thread, the network only, on 1 and
+  20 observations.
 * With ``--baseline FILE`` (another ``rvojax_runtime.py``, e.g. the copy in an older
   export directory): ``baseline_median_ms`` / ``baseline_p99_ms`` /
   ``baseline_cpu_median_ms`` of that runtime on the same export and the same calls,
@@ -130,13 +133,33 @@ def _stablehlo_latency(out: Path, repeats: int, warmup: int) -> tuple[float, flo
     return _stats(times[warmup:])
 
 
+def _onnx_latency(out: Path, repeats: int, warmup: int, batch: int) -> tuple[float, float]:
+    import onnxruntime
+
+    from rvojax.export import ONNX_FILE, run_onnx
+    from rvojax.export.artifacts import sample_observations
+
+    options = onnxruntime.SessionOptions()
+    options.intra_op_num_threads = options.inter_op_num_threads = 1
+    session = onnxruntime.InferenceSession(
+        str(out / ONNX_FILE), options, providers=["CPUExecutionProvider"]
+    )
+    observations = sample_observations(5, count=batch)
+    times = []
+    for _ in range(warmup + repeats):
+        start = time.perf_counter()
+        run_onnx(session, *observations)
+        times.append(time.perf_counter() - start)
+    return _stats(times[warmup:])
+
+
 def measure(
     name: str, policy, root: Path, repeats: int, warmup: int, baseline: Path | None = None
 ) -> dict:
     from rvojax.export import export_policy
     from rvojax.networks import param_count
 
-    out = export_policy(policy, root / name, check=False)
+    out = export_policy(policy, root / name, check=False, onnx=True)
     child = subprocess.run(
         [
             sys.executable,
@@ -156,6 +179,11 @@ def measure(
     (wall, cpu), *baseline_times, gap = json.loads(child.stdout)
     median, p99 = _stats(wall)
     hlo_median, hlo_p99 = _stablehlo_latency(out, repeats, warmup)
+    onnx = {}
+    for batch in (1, 20):
+        median_b, p99_b = _onnx_latency(out, repeats, warmup, batch)
+        onnx[f"onnx_batch{batch}_median_ms"] = median_b
+        onnx[f"onnx_batch{batch}_p99_ms"] = p99_b
     network = policy.config.network
     compared = {}
     if baseline_times:
@@ -184,6 +212,7 @@ def measure(
         "cpu_median_ms": _stats(cpu)[0],
         "stablehlo_batch20_median_ms": hlo_median,
         "stablehlo_batch20_p99_ms": hlo_p99,
+        **onnx,
         **compared,
         "repeats": repeats,
         "numpy": np.__version__,

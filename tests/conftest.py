@@ -37,6 +37,37 @@ settings.register_profile(
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "rvojax"))
 
 
+# The costliest test files (minutes each on a 2-core machine, mostly compiling) run first,
+# so that pytest-xdist's two workers finish together instead of one idling while the other
+# runs a long file that happened to come last (``--no-loadscope-reorder`` in pyproject.toml
+# keeps this order). The training CLI and driver tests share one smoke run, trained by
+# whichever asks first: listed second and fourth, they land on the same worker in turn.
+COSTLIEST_FIRST = (
+    "tests/test_notebooks.py",
+    "tests/training/test_cli.py",
+    "tests/test_ppo.py",
+    "tests/training/test_driver.py",
+    "tests/test_parallel.py",
+    "tests/training/test_sweep.py",
+    "tests/baselines/test_orca.py",
+    "tests/test_env.py",
+    "tests/evaluation/test_cli.py",
+    "tests/test_networks.py",
+    "tests/evaluation/test_runner.py",
+)
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    rank = {name: i for i, name in enumerate(COSTLIEST_FIRST)}
+    root = Path(str(config.rootpath))
+
+    def key(item) -> int:
+        path = Path(str(item.path)).relative_to(root).as_posix()
+        return rank.get(path, len(rank))
+
+    items.sort(key=key)  # stable: the other files keep their order, after these
+
+
 @pytest.fixture(scope="session")
 def once_per_session(tmp_path_factory) -> Callable[[str, Callable[[Path], Any]], tuple]:
     """``once(name, make) -> (directory, outcome)``: ``make(directory)`` runs for the

@@ -4,7 +4,8 @@ Robots of simulated episodes (circle, random, and a circle through static discs 
 walls) are driven one by one through their own NumPy :class:`~rvojax.runtime.Controller`
 while the batched simulator steps them: every controller's observation must equal the
 simulator's, its command and ``(v, omega)`` the simulator's conversion, the network's
-actions the JAX policy's and the StableHLO artifact's, and the circle episode must
+actions the JAX policy's, the StableHLO artifact's and the ONNX model's, and the
+circle episode must
 retrace the batched rollout. Then the runtime alone: it imports with JAX and flax
 blocked (the exported copy, and ``rvojax.runtime`` through the package), and every
 damaged export directory or bad argument raises one error naming it.
@@ -27,7 +28,7 @@ import pytest
 
 from rvojax import runtime
 from rvojax.env import NavigationEnv
-from rvojax.export import export_policy, load_stablehlo
+from rvojax.export import ONNX_FILE, export_policy, load_stablehlo, onnx_session, run_onnx
 from rvojax.observation import Observation
 from rvojax.policy import load_policy
 from rvojax.scenarios import CircleScenario
@@ -98,7 +99,8 @@ def params(policy):
 
 @pytest.fixture(scope="module")
 def export_dir(tmp_path_factory, policy):
-    return export_policy(policy, tmp_path_factory.mktemp("runtime") / "export", check=False)
+    out = tmp_path_factory.mktemp("runtime") / "export"
+    return export_policy(policy, out, check=False, onnx=True)
 
 
 @pytest.fixture(scope="module")
@@ -232,11 +234,11 @@ def test_controller_retraces_the_batched_rollout(driven, simulator, params, poli
     np.testing.assert_array_equal(run["state"].collided, final.collided)
 
 
-def test_actions_equal_the_jax_policy_and_the_stablehlo_artifact(
+def test_actions_equal_the_jax_policy_and_the_compiled_artifacts(
     driven, exported, export_dir, policy
 ):
     """The network on every observation of the driven episodes: NumPy runtime, JAX
-    policy and StableHLO artifact agree within 1e-5."""
+    policy, StableHLO artifact and ONNX model (ONNX Runtime) agree within 1e-5."""
     seen = [x for run in driven.values() for x in run["seen"]]
     proprio, neighbours, mask = (np.stack(column) for column in zip(*seen, strict=True))
     assert len(proprio) >= 1800 and len(set(mask.sum(1).tolist())) >= 3
@@ -245,6 +247,8 @@ def test_actions_equal_the_jax_policy_and_the_stablehlo_artifact(
     stablehlo_actions = np.asarray(load_stablehlo(export_dir).call(proprio, neighbours, mask))
     assert np.abs(numpy_actions - reference).max() <= ACTION_TOL
     assert np.abs(stablehlo_actions - reference).max() <= ACTION_TOL
+    onnx_actions = run_onnx(onnx_session(export_dir / ONNX_FILE), proprio, neighbours, mask)
+    assert np.abs(onnx_actions - reference).max() <= ACTION_TOL
     # Batched rows and one robot at a time take different paths through the GRU (the
     # single-robot layout of runtime.SingleRobotLayout): every count of neighbours.
     rows = [int(np.flatnonzero(mask.sum(1) == count)[0]) for count in np.unique(mask.sum(1))]
@@ -255,9 +259,10 @@ def test_actions_equal_the_jax_policy_and_the_stablehlo_artifact(
     np.testing.assert_allclose(one_at_a_time, numpy_actions[rows], rtol=0, atol=1e-6)
 
 
-def test_any_mask_pattern_and_batch_shape(exported, policy):
-    """Masks with gaps (not only padding first): the JAX masked GRU's results; extra
-    batch axes and an empty batch keep their shapes."""
+def test_any_mask_pattern_and_batch_shape(exported, export_dir, policy):
+    """Masks with gaps (not only padding first): the JAX masked GRU's results, from the
+    NumPy runtime and the ONNX model; extra batch axes and an empty batch keep their
+    shapes."""
     rng = np.random.default_rng(1)
     k = exported.kappa
     mask = rng.random((ROBOTS, k)) < 0.5  # the (10, ...) shape the JAX policy compiled
@@ -266,6 +271,8 @@ def test_any_mask_pattern_and_batch_shape(exported, policy):
     reference = policy.act(Observation(*map(jnp.asarray, (proprio, neighbours, mask))))
     got = exported.act(proprio, neighbours, mask.astype(np.int8))
     assert np.abs(got - np.asarray(reference)).max() <= ACTION_TOL
+    onnx_actions = run_onnx(onnx_session(export_dir / ONNX_FILE), proprio, neighbours, mask)
+    assert np.abs(onnx_actions - np.asarray(reference)).max() <= ACTION_TOL
     for i in range(ROBOTS):  # one observation at a time: the single-robot path
         single = exported.act(proprio[i], neighbours[i], mask[i])
         np.testing.assert_allclose(single, got[i], rtol=0, atol=1e-6)

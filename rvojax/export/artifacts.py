@@ -10,13 +10,15 @@ with (by default its evaluation setting, :meth:`rvojax.policy.Policy.evaluation_
   symbolic batch dimension. The neighbour count is fixed at ``kappa``: the GRU is
   unrolled over its ``kappa`` slots in Python, which needs a concrete length.
 * ``rvojax_runtime.py``: a copy of :mod:`rvojax.runtime`, the NumPy-only runtime.
+* ``act.onnx`` (with ``onnx=True``): the same function as an ONNX model
+  (:mod:`rvojax.export.onnx_model`), batch symbolic, neighbour count ``kappa``.
 * ``policy.json``, written last: format version, network config, observation layout,
   every ``EnvParams`` field (serialized generically, so new fields are recorded without
   a change here), ``kappa``, versions, the source policy file's SHA-256 and every other
   file's size and SHA-256.
 
 :func:`check_export` then loads the directory with the NumPy runtime and compares its
-actions, and the StableHLO artifact's, with the JAX policy's.
+actions, the StableHLO artifact's and the ONNX model's, with the JAX policy's.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ import numpy as np
 import rvojax
 from rvojax import runtime
 from rvojax.env import EnvParams
+from rvojax.export.onnx_model import ONNX_FILE, build_onnx_model, onnx_session, run_onnx
 from rvojax.observation import NEIGHBOUR_DIM, PROPRIO_DIM, Observation
 from rvojax.policy import CheckpointError, Policy, load_policy, resolve_policy_path
 from rvojax.serialization import to_dict
@@ -44,6 +47,7 @@ STABLEHLO_FILE = "act.stablehlo"
 # One set of artifacts runs on a CPU or an NVIDIA GPU; lowering for CUDA needs no GPU.
 STABLEHLO_PLATFORMS = ("cpu", "cuda")
 EXPORT_FILES = (runtime.PARAMS_FILE, STABLEHLO_FILE, runtime.RUNTIME_FILE)
+OPTIONAL_FILES = (ONNX_FILE,)
 # Largest action difference check_export accepts between the three implementations;
 # float32 round-off is ~1e-6 (tests/test_export.py holds them to 1e-5 on episodes).
 CHECK_TOLERANCE = 1e-4
@@ -102,6 +106,15 @@ def _act_function(policy: Policy):
     return act
 
 
+def _artifact_inputs(k: int) -> list[dict[str, Any]]:
+    """The ``inputs`` entry of both compiled artifacts: names, shapes and dtypes."""
+    return [
+        {"name": "proprio", "shape": ["batch", PROPRIO_DIM], "dtype": "float32"},
+        {"name": "neighbours", "shape": ["batch", k, NEIGHBOUR_DIM], "dtype": "float32"},
+        {"name": "neighbour_mask", "shape": ["batch", k], "dtype": "bool"},
+    ]
+
+
 def _export_stablehlo(policy: Policy) -> tuple[bytes, dict[str, Any]]:
     """The serialized ``jax.export`` artifact of ``act`` and its policy.json entry."""
     (batch,) = jax.export.symbolic_shape("batch")
@@ -117,11 +130,7 @@ def _export_stablehlo(policy: Policy) -> tuple[bytes, dict[str, Any]]:
     entry = {
         "file": STABLEHLO_FILE,
         "call": "jax.export.deserialize(data).call(proprio, neighbours, neighbour_mask)",
-        "inputs": [
-            {"name": "proprio", "shape": ["batch", PROPRIO_DIM], "dtype": "float32"},
-            {"name": "neighbours", "shape": ["batch", k, NEIGHBOUR_DIM], "dtype": "float32"},
-            {"name": "neighbour_mask", "shape": ["batch", k], "dtype": "bool"},
-        ],
+        "inputs": _artifact_inputs(k),
         "outputs": [{"name": "action", "shape": ["batch", 2], "dtype": "float32"}],
         "symbolic_dimensions": ["batch"],
         "fixed_dimensions": {"kappa": k},
@@ -154,6 +163,7 @@ def policy_metadata(
     source: dict[str, Any],
     stablehlo: dict[str, Any],
     files: dict[str, dict[str, Any]],
+    onnx: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The ``policy.json`` object of an export (schema in docs/deployment.md)."""
     k = policy.config.kappa
@@ -195,6 +205,7 @@ def policy_metadata(
             "arrays": {name: list(a.shape) for name, a in sorted(arrays.items())},
         },
         "stablehlo": stablehlo,
+        "onnx": onnx,
         "files": files,
     }
 
@@ -224,7 +235,7 @@ def _prepare_out_dir(out_dir: Path) -> None:
     if out_dir.exists() and not out_dir.is_dir():
         raise ExportError(f"{out_dir}: exists and is not a directory")
     if out_dir.is_dir():
-        known = {runtime.POLICY_JSON, *EXPORT_FILES, *runtime.IGNORED_ENTRIES}
+        known = {runtime.POLICY_JSON, *EXPORT_FILES, *OPTIONAL_FILES, *runtime.IGNORED_ENTRIES}
         others = sorted(p.name for p in out_dir.iterdir() if p.name not in known)
         if others:
             raise ExportError(
@@ -260,12 +271,33 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
         return f.read()
 
 
+def _onnx_model(policy: Policy) -> tuple[bytes, dict[str, Any]]:
+    """The serialized ``act.onnx`` of ``policy`` and its policy.json entry."""
+    k = policy.config.kappa
+    model = build_onnx_model(
+        actor_arrays(policy), policy.config.network.activation, k, doc=_ACTION_DOC
+    )
+    entry = {
+        "file": ONNX_FILE,
+        "call": "onnxruntime.InferenceSession(path).run(['action'], {'proprio': ..., "
+        "'neighbours': ..., 'neighbour_mask': ...})",
+        "inputs": _artifact_inputs(k),
+        "outputs": [{"name": "action", "shape": ["batch", 2], "dtype": "float32"}],
+        "symbolic_dimensions": ["batch"],
+        "fixed_dimensions": {"kappa": k},
+        "opset": model.opset_import[0].version,
+        "ir_version": model.ir_version,
+    }
+    return model.SerializeToString(), entry
+
+
 def export_policy(
     policy: Policy | str | os.PathLike,
     out_dir: str | os.PathLike,
     *,
     env_params: EnvParams | None = None,
     check: bool = True,
+    onnx: bool = False,
 ) -> Path:
     """Write the export directory of ``policy``; returns ``out_dir`` as a Path.
 
@@ -278,10 +310,12 @@ def export_policy(
         policy's evaluation setting (``policy.evaluation_params()``: the paper's test
         protocol with the policy's own ``mu``).
       check: afterwards, load the directory with the NumPy runtime and compare its
-        actions and the StableHLO artifact's with the JAX policy's (:func:`check_export`).
+        actions, the StableHLO artifact's and the ONNX model's with the JAX policy's
+        (:func:`check_export`).
+      onnx: also write ``act.onnx`` (needs ``pip install 'rvojax[onnx]'``).
 
     Raises:
-      ExportError: an unusable ``out_dir``, or a failed check.
+      ExportError: an unusable ``out_dir``, a missing ONNX package, or a failed check.
       rvojax.policy.CheckpointError: a missing, corrupt or incompatible policy.
     """
     loaded, source = _source(policy)
@@ -289,6 +323,7 @@ def export_policy(
     if not isinstance(env_params, EnvParams):
         raise ExportError(f"env_params must be EnvParams, got {type(env_params).__name__}")
     out = Path(out_dir)
+    onnx_bytes, onnx_entry = _onnx_model(loaded) if onnx else (None, None)
     _prepare_out_dir(out)
     serialized, stablehlo = _export_stablehlo(loaded)
     files = {
@@ -300,9 +335,13 @@ def export_policy(
             out / runtime.RUNTIME_FILE, Path(runtime.__file__).read_bytes()
         ),
     }
+    if onnx_bytes is not None:
+        files[ONNX_FILE] = _write_atomic(out / ONNX_FILE, onnx_bytes)
+    elif (out / ONNX_FILE).exists():  # an earlier export's: it would not match this one
+        (out / ONNX_FILE).unlink()
     # policy.json last: a directory whose writing was interrupted fails the runtime's
     # checks (its files do not match the listing) instead of loading half an export.
-    meta = policy_metadata(loaded, env_params, source, stablehlo, files)
+    meta = policy_metadata(loaded, env_params, source, stablehlo, files, onnx_entry)
     _write_atomic(out / runtime.POLICY_JSON, (json.dumps(meta, indent=2) + "\n").encode())
     if check:
         check_export(out, loaded)
@@ -333,8 +372,11 @@ def check_export(out_dir: str | os.PathLike, policy: Policy) -> dict[str, float]
     time: a single observation (a robot's controller) takes its own path through the
     network (``rvojax.runtime.SingleRobotLayout``).
 
+    With an ``act.onnx`` in the directory, ONNX Runtime's actions are compared too.
+
     Returns:
-      ``{"numpy": max |difference|, "numpy_single": ..., "stablehlo": ...}``.
+      ``{"numpy": max |difference|, "numpy_single": ..., "stablehlo": ...}``, and
+      ``"onnx"`` with an ONNX model.
 
     Raises:
       ExportError: the directory does not load, or a difference exceeds
@@ -349,6 +391,9 @@ def check_export(out_dir: str | os.PathLike, policy: Policy) -> dict[str, float]
         "numpy_single": np.stack([exported.act(*one) for one in zip(*first, strict=True)]),
         "stablehlo": np.asarray(load_stablehlo(out_dir).call(proprio, neighbours, mask)),
     }
+    if ONNX_FILE in exported.metadata["files"]:
+        session = onnx_session(Path(out_dir) / ONNX_FILE)
+        actions["onnx"] = run_onnx(session, proprio, neighbours, mask)
     errors = {name: float(np.max(np.abs(a - reference[: len(a)]))) for name, a in actions.items()}
     bad = {name: e for name, e in errors.items() if not e <= CHECK_TOLERANCE}
     if bad:

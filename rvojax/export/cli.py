@@ -29,9 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="python -m rvojax.export",
         description="Export a trained RL-RVO policy for deployment without JAX: params.npz, "
-        "policy.json, act.stablehlo (jax.export) and rvojax_runtime.py (NumPy-only runtime) "
-        "in OUT_DIR; then check that the NumPy runtime and the StableHLO artifact act as the "
-        "JAX policy does (docs/deployment.md).",
+        "policy.json, act.stablehlo (jax.export), rvojax_runtime.py (NumPy-only runtime) and, "
+        "with --onnx, act.onnx in OUT_DIR; then check that each acts as the JAX policy does "
+        "(docs/deployment.md).",
         epilog='Example: python -m rvojax.export default out/ && python -c "import sys; '
         "sys.path.insert(0, 'out'); import rvojax_runtime as rt; print(rt.load('out'))\"",
     )
@@ -47,9 +47,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="a new or empty directory, or an earlier export (its files are replaced)",
     )
     parser.add_argument(
+        "--onnx",
+        action="store_true",
+        help="also write act.onnx, the same batched act function as an ONNX model (opset "
+        "17, symbolic batch) for ONNX Runtime or TensorRT; needs pip install 'rvojax[onnx]'",
+    )
+    parser.add_argument(
         "--no-check",
         action="store_true",
-        help="skip the agreement check of the NumPy runtime and the StableHLO artifact",
+        help="skip the agreement check of the NumPy runtime, the StableHLO artifact and "
+        "the ONNX model with the JAX policy",
     )
     return parser
 
@@ -58,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         policy = load_policy(args.policy)
-        out = export_policy(policy, args.out_dir, check=False)
+        out = export_policy(policy, args.out_dir, check=False, onnx=args.onnx)
         errors = None if args.no_check else check_export(out, policy)
     except USER_ERRORS as error:
         print(f"error: {error}", file=sys.stderr)
