@@ -37,16 +37,23 @@ settings.register_profile(
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "rvojax"))
 
 
-# The costliest test files (minutes each on a 2-core machine, mostly compiling) run first,
-# so that pytest-xdist's two workers finish together instead of one idling while the other
-# runs a long file that happened to come last (``--no-loadscope-reorder`` in pyproject.toml
-# keeps this order). The training CLI and driver tests share one smoke run, trained by
-# whichever asks first: listed second and fourth, they land on the same worker in turn.
+# Under pytest-xdist (``--dist loadgroup``) each test file is one unit of work, run whole
+# on one worker, so that its module fixtures (most of them training or compiling) are
+# built once. The training CLI and driver tests are one unit: they run the same smoke
+# configuration in-process, and on one worker the second reuses the first's compiled
+# programs and smoke run. The costliest units (minutes each on a 2-core machine) are
+# handed out first (``--no-loadscope-reorder`` in pyproject.toml keeps this order), so
+# the two workers finish together instead of one idling while the other runs a long
+# file that happened to come last.
+SHARED_UNITS = {
+    "tests/training/test_cli.py": "training-smoke",
+    "tests/training/test_driver.py": "training-smoke",
+}
 COSTLIEST_FIRST = (
-    "tests/test_notebooks.py",
     "tests/training/test_cli.py",
-    "tests/test_ppo.py",
     "tests/training/test_driver.py",
+    "tests/test_notebooks.py",
+    "tests/test_ppo.py",
     "tests/test_parallel.py",
     "tests/training/test_sweep.py",
     "tests/baselines/test_orca.py",
@@ -60,12 +67,10 @@ COSTLIEST_FIRST = (
 def pytest_collection_modifyitems(config, items) -> None:
     rank = {name: i for i, name in enumerate(COSTLIEST_FIRST)}
     root = Path(str(config.rootpath))
-
-    def key(item) -> int:
-        path = Path(str(item.path)).relative_to(root).as_posix()
-        return rank.get(path, len(rank))
-
-    items.sort(key=key)  # stable: the other files keep their order, after these
+    path = lambda item: Path(str(item.path)).relative_to(root).as_posix()
+    items.sort(key=lambda item: rank.get(path(item), len(rank)))  # stable: the rest after
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(SHARED_UNITS.get(path(item), path(item))))
 
 
 @pytest.fixture(scope="session")
