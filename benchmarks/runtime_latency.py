@@ -134,16 +134,10 @@ def _stablehlo_latency(out: Path, repeats: int, warmup: int) -> tuple[float, flo
 
 
 def _onnx_latency(out: Path, repeats: int, warmup: int, batch: int) -> tuple[float, float]:
-    import onnxruntime
-
-    from rvojax.export import ONNX_FILE, run_onnx
+    from rvojax.export import ONNX_FILE, onnx_session, run_onnx
     from rvojax.export.artifacts import sample_observations
 
-    options = onnxruntime.SessionOptions()
-    options.intra_op_num_threads = options.inter_op_num_threads = 1
-    session = onnxruntime.InferenceSession(
-        str(out / ONNX_FILE), options, providers=["CPUExecutionProvider"]
-    )
+    session = onnx_session(out / ONNX_FILE, threads=1)
     observations = sample_observations(5, count=batch)
     times = []
     for _ in range(warmup + repeats):

@@ -106,13 +106,19 @@ def _act_function(policy: Policy):
     return act
 
 
-def _artifact_inputs(k: int) -> list[dict[str, Any]]:
-    """The ``inputs`` entry of both compiled artifacts: names, shapes and dtypes."""
-    return [
-        {"name": "proprio", "shape": ["batch", PROPRIO_DIM], "dtype": "float32"},
-        {"name": "neighbours", "shape": ["batch", k, NEIGHBOUR_DIM], "dtype": "float32"},
-        {"name": "neighbour_mask", "shape": ["batch", k], "dtype": "bool"},
-    ]
+def _signature(k: int) -> dict[str, Any]:
+    """What both compiled artifacts' policy.json entries share: inputs and outputs
+    (names, shapes, dtypes) and which dimensions are symbolic or fixed."""
+    return {
+        "inputs": [
+            {"name": "proprio", "shape": ["batch", PROPRIO_DIM], "dtype": "float32"},
+            {"name": "neighbours", "shape": ["batch", k, NEIGHBOUR_DIM], "dtype": "float32"},
+            {"name": "neighbour_mask", "shape": ["batch", k], "dtype": "bool"},
+        ],
+        "outputs": [{"name": "action", "shape": ["batch", 2], "dtype": "float32"}],
+        "symbolic_dimensions": ["batch"],
+        "fixed_dimensions": {"kappa": k},
+    }
 
 
 def _export_stablehlo(policy: Policy) -> tuple[bytes, dict[str, Any]]:
@@ -130,10 +136,7 @@ def _export_stablehlo(policy: Policy) -> tuple[bytes, dict[str, Any]]:
     entry = {
         "file": STABLEHLO_FILE,
         "call": "jax.export.deserialize(data).call(proprio, neighbours, neighbour_mask)",
-        "inputs": _artifact_inputs(k),
-        "outputs": [{"name": "action", "shape": ["batch", 2], "dtype": "float32"}],
-        "symbolic_dimensions": ["batch"],
-        "fixed_dimensions": {"kappa": k},
+        **_signature(k),
         "platforms": list(exported.platforms),
         "calling_convention_version": exported.calling_convention_version,
         "jax_version": jax.__version__,
@@ -271,20 +274,16 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
         return f.read()
 
 
-def _onnx_model(policy: Policy) -> tuple[bytes, dict[str, Any]]:
-    """The serialized ``act.onnx`` of ``policy`` and its policy.json entry."""
+def _onnx_model(policy: Policy, arrays: dict[str, np.ndarray]) -> tuple[bytes, dict[str, Any]]:
+    """The serialized ``act.onnx`` of ``policy``, built from its ``params.npz`` arrays,
+    and its policy.json entry."""
     k = policy.config.kappa
-    model = build_onnx_model(
-        actor_arrays(policy), policy.config.network.activation, k, doc=_ACTION_DOC
-    )
+    model = build_onnx_model(arrays, policy.config.network.activation, k, doc=_ACTION_DOC)
     entry = {
         "file": ONNX_FILE,
         "call": "onnxruntime.InferenceSession(path).run(['action'], {'proprio': ..., "
         "'neighbours': ..., 'neighbour_mask': ...})",
-        "inputs": _artifact_inputs(k),
-        "outputs": [{"name": "action", "shape": ["batch", 2], "dtype": "float32"}],
-        "symbolic_dimensions": ["batch"],
-        "fixed_dimensions": {"kappa": k},
+        **_signature(k),
         "opset": model.opset_import[0].version,
         "ir_version": model.ir_version,
     }
@@ -323,13 +322,12 @@ def export_policy(
     if not isinstance(env_params, EnvParams):
         raise ExportError(f"env_params must be EnvParams, got {type(env_params).__name__}")
     out = Path(out_dir)
-    onnx_bytes, onnx_entry = _onnx_model(loaded) if onnx else (None, None)
+    arrays = actor_arrays(loaded)
+    onnx_bytes, onnx_entry = _onnx_model(loaded, arrays) if onnx else (None, None)
     _prepare_out_dir(out)
     serialized, stablehlo = _export_stablehlo(loaded)
     files = {
-        runtime.PARAMS_FILE: _write_atomic(
-            out / runtime.PARAMS_FILE, _npz_bytes(actor_arrays(loaded))
-        ),
+        runtime.PARAMS_FILE: _write_atomic(out / runtime.PARAMS_FILE, _npz_bytes(arrays)),
         STABLEHLO_FILE: _write_atomic(out / STABLEHLO_FILE, serialized),
         runtime.RUNTIME_FILE: _write_atomic(
             out / runtime.RUNTIME_FILE, Path(runtime.__file__).read_bytes()

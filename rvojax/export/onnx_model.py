@@ -31,14 +31,16 @@ from typing import Any
 
 import numpy as np
 
+from rvojax import runtime
 from rvojax.runtime import ExportError
 
 ONNX_FILE = "act.onnx"
 OPSET = 17
 IR_VERSION = 8
-INPUTS = ("proprio", "neighbours", "neighbour_mask")
-_GELU_C = float(np.sqrt(2.0 / np.pi))  # flax's gelu is the tanh approximation
-_LAYER_NORM_EPSILON = 1e-6  # flax.linen.LayerNorm's default
+# The NumPy runtime's constants, so that the three implementations share them: flax's
+# gelu (its tanh approximation) and LayerNorm epsilon.
+_GELU_C = runtime._GELU_C
+_LAYER_NORM_EPSILON = runtime._LAYER_NORM_EPSILON
 
 
 def _require(module: str) -> Any:
@@ -171,25 +173,23 @@ def build_onnx_model(
     return model
 
 
-def onnx_session(model: Any) -> Any:
+def onnx_session(model: Any, threads: int | None = None) -> Any:
     """An ``onnxruntime.InferenceSession`` on the CPU of ``model``: the path of an
-    ``act.onnx`` or a serialized model's bytes."""
+    ``act.onnx`` or a serialized model's bytes; ``threads`` caps its thread pools
+    (None: ONNX Runtime's default, one thread per core)."""
     ort = _require("onnxruntime")
+    options = ort.SessionOptions()
+    if threads is not None:
+        options.intra_op_num_threads = options.inter_op_num_threads = threads
     model = model if isinstance(model, bytes) else str(model)
-    return ort.InferenceSession(model, providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
 
 
 def run_onnx(session: Any, proprio: Any, neighbours: Any, neighbour_mask: Any) -> np.ndarray:
     """``action (batch, 2)`` of :func:`onnx_session`'s model on a batch of observations."""
-    feeds = dict(
-        zip(
-            INPUTS,
-            (
-                np.asarray(proprio, np.float32),
-                np.asarray(neighbours, np.float32),
-                np.asarray(neighbour_mask, bool),
-            ),
-            strict=True,
-        )
-    )
+    feeds = {
+        "proprio": np.asarray(proprio, np.float32),
+        "neighbours": np.asarray(neighbours, np.float32),
+        "neighbour_mask": np.asarray(neighbour_mask, bool),
+    }
     return session.run(["action"], feeds)[0]
