@@ -17,7 +17,13 @@ every step because ``step`` computes a reset layout for every environment) and
 ``random-pool`` (the same wrapped in a :class:`~rvojax.scenarios.PooledScenario` of
 ``--pool`` pre-drawn layouts, the training option ``StageConfig.layout_pool``).
 
-Prints one JSON object per line: N, B, scenario, robot_steps_per_s (median),
+``--resets R1,R2,...`` times every setting with each number of shared reset draws per
+step (:meth:`~rvojax.env.NavigationEnv.step_batch`'s optimistic resets, the training
+option ``PPOConfig.resets_per_step``; 0, the default: one reset per environment).
+
+    python benchmarks/env_throughput.py --quick --scenarios circle-train,random-pool --resets 0,64
+
+Prints one JSON object per line: N, B, scenario, resets, robot_steps_per_s (median),
 env_steps_per_s, compile_s, pool_s (drawing the pool, random-pool only), step_us (per
 environment step of the whole batch), state_bytes (memory of the batched EnvState),
 repeats. The repetitions of all settings are interleaved (round-robin), so ratios
@@ -57,7 +63,9 @@ def build_scenario(name: str, num_robots: int, pool: int) -> tuple[Scenario, flo
     return scenario, time.perf_counter() - t0
 
 
-def prepare(num_robots: int, batch: int, scenario: str, steps: int, pool: int = 4096) -> dict:
+def prepare(
+    num_robots: int, batch: int, scenario: str, steps: int, pool: int = 4096, resets: int = 0
+) -> dict:
     """Compile one setting and run it once (warm-up). Returns the setting's row so far
     and, under ``"_run"``, a function ``repeat(r) -> seconds`` timing one repetition."""
     generator, pool_s = build_scenario(scenario, num_robots, pool)
@@ -65,15 +73,14 @@ def prepare(num_robots: int, batch: int, scenario: str, steps: int, pool: int = 
     params = EnvParams.train()
     keys = jax.random.split(jax.random.key(0), batch)
     _, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, params)
-    step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
 
     @jax.jit
     def run(state, key):
         def body(state, k):
             k_act, k_env = jax.random.split(k)
             action = jax.random.uniform(k_act, (batch, num_robots, 2), minval=-1.0, maxval=1.0)
-            obs, state, reward, terminated, truncated, _ = step(
-                jax.random.split(k_env, batch), state, action, params
+            obs, state, reward, terminated, truncated, _ = env.step_batch(
+                k_env, state, action, params, resets
             )
             checksum = (
                 jnp.sum(reward)
@@ -94,6 +101,7 @@ def prepare(num_robots: int, batch: int, scenario: str, steps: int, pool: int = 
         "N": num_robots,
         "B": batch,
         "scenario": scenario,
+        "resets": resets,
         "compile_s": round(compile_s, 2),
         "pool_s": round(pool_s, 2),
         "pool": pool if scenario == "random-pool" else 0,
@@ -143,6 +151,11 @@ def main() -> None:
         help=f"comma-separated scenarios of {SCENARIOS} (circle is the training scenario)",
     )
     parser.add_argument("--pool", type=int, default=4096, help="layouts in random-pool")
+    parser.add_argument(
+        "--resets",
+        default="0",
+        help="comma-separated shared reset draws per step (0: one per environment)",
+    )
     parser.add_argument("--repeats", type=int, default=5, help="timed repetitions (median)")
     args = parser.parse_args()
     print(
@@ -171,7 +184,8 @@ def main() -> None:
     for n, b, scenario in grid:
         # Keep each repetition near 0.2-1 s: more steps for small batches.
         steps = max(20, min(2000, 200_000 // (n * b)))
-        cases.append(prepare(n, b, scenario, steps, args.pool))
+        for resets in (int(r) for r in args.resets.split(",")):
+            cases.append(prepare(n, b, scenario, steps, args.pool, resets))
     for r in range(args.repeats):
         for case in cases:
             case["_run"](r)

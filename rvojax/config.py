@@ -6,6 +6,8 @@ every checkpoint) reproduces a run. Presets:
 - ``default``: rvojax's fast setting, tuned to reach the paper's success rates on a
   2-core CPU (see BENCHMARKS.md for the measured curve and the reasons for each change);
 - ``paper``: the authors' hyperparameters (docs/method.md section 6), for reference runs;
+- ``scenes``: the shipped ``default`` policy fine-tuned on random, corridor and obstacle
+  scenes mixed with the circle;
 - ``smoke``: a seconds-long run for tests and CI.
 """
 
@@ -21,7 +23,10 @@ from rvojax.reward import RewardParams
 from rvojax.scenarios import (
     MAX_EXTENT,
     MAX_POOL_SIZE,
+    OBSTACLE_DISCS,
+    RANDOMISED_CORRIDOR,
     CircleScenario,
+    CorridorScenario,
     MixtureScenario,
     PooledScenario,
     RandomScenario,
@@ -51,7 +56,12 @@ class StageConfig:
       position_jitter: uniform start/goal noise per axis (m).
       random_fraction: probability that an episode is drawn from the random scenario
         instead of the circle (0: circle only, as in the paper).
-      random_size: side of the random scenario's square (m).
+      random_size: side of the random scenario's square (m), also the obstacle scene's.
+      corridor_fraction: probability of a corridor episode (two walls, the protocol's
+        randomised corridor; with ``min_robots``, a random robot count too).
+      obstacle_fraction: probability of an obstacle episode (the random scenario with
+        :data:`~rvojax.scenarios.OBSTACLE_DISCS` static discs). The circle gets what the
+        three fractions leave; they must sum to at most 1.
       num_envs: environments in this stage (None: ``PPOConfig.num_envs``); e.g. more
         environments, hence larger and less noisy batches, once the crowd is large.
       lr_scale: multiplies every learning rate during this stage (fine-tuning).
@@ -63,7 +73,8 @@ class StageConfig:
         :class:`~rvojax.scenarios.PooledScenario` of this many layouts pre-drawn from
         the random scenario (seed 0; a random square symmetry and fresh headings per
         episode) instead of running its rejection sampler at every step: the
-        auto-reset then costs a gather (BENCHMARKS.md section 1). 0: the exact sampler.
+        auto-reset then costs a gather (BENCHMARKS.md section 1); likewise for the
+        obstacle scene. 0: the exact samplers.
     """
 
     num_robots: int = 10
@@ -74,6 +85,8 @@ class StageConfig:
     position_jitter: float = 0.0
     random_fraction: float = 0.0
     random_size: float = 10.0
+    corridor_fraction: float = 0.0
+    obstacle_fraction: float = 0.0
     num_envs: int | None = None
     lr_scale: float = 1.0
     env: EnvParams | None = None
@@ -89,6 +102,14 @@ class StageConfig:
         check_range(o, "lr_scale", self.lr_scale, 0.0, 100.0, low_open=True)
         check_range(o, "iterations", self.iterations, 0, 10**7, integer=True)
         check_range(o, "random_fraction", self.random_fraction, 0.0, 1.0)
+        check_range(o, "corridor_fraction", self.corridor_fraction, 0.0, 1.0)
+        check_range(o, "obstacle_fraction", self.obstacle_fraction, 0.0, 1.0)
+        others = self.random_fraction + self.corridor_fraction + self.obstacle_fraction
+        if others > 1.0 + 1e-9:
+            raise ConfigError(
+                f"{o}: random_fraction + corridor_fraction + obstacle_fraction = {others:g} "
+                "must be at most 1 (the circle gets the rest)"
+            )
         # Checked here as well as by the scenarios, which see only some of them (no
         # random scenario without random_fraction) and would name their own fields.
         check_range(o, "circle_radius", self.circle_radius, 0.0, MAX_EXTENT, low_open=True)
@@ -115,21 +136,60 @@ class StageConfig:
         return base if self.env is None else self.env
 
     def scenario(self) -> Scenario:
-        circle = CircleScenario(
+        """The stage's episode generator: the circle, or a mixture with the random,
+        corridor and obstacle scenes by their fractions."""
+        others = self.random_fraction + self.corridor_fraction + self.obstacle_fraction
+        random = RandomScenario(self.num_robots, self.random_size)
+        members = [
+            (self._circle(), max(1.0 - others, 0.0)),
+            (self._pooled(random), self.random_fraction),
+            (
+                CorridorScenario(
+                    self.num_robots, min_robots=self.min_robots, **RANDOMISED_CORRIDOR
+                ),
+                self.corridor_fraction,
+            ),
+            (
+                self._pooled(dataclasses.replace(random, discs=OBSTACLE_DISCS)),
+                self.obstacle_fraction,
+            ),
+        ]
+        members = [(s, p) for s, p in members if p > 0.0]
+        if len(members) == 1:
+            return members[0][0]
+        scenarios, weights = zip(*members, strict=True)
+        return MixtureScenario(tuple(scenarios), tuple(weights))
+
+    def describe(self) -> str:
+        """``circle x10``, or the robot range and scene mixture, e.g. ``x10-20: circle
+        0.7, random 0.3``."""
+        robots = (
+            f"x{self.num_robots}"
+            if self.min_robots is None
+            else (f"x{self.min_robots}-{self.num_robots}")
+        )
+        others = self.random_fraction + self.corridor_fraction + self.obstacle_fraction
+        if others == 0.0:
+            return f"circle {robots}"
+        shares = (
+            ("circle", max(1.0 - others, 0.0)),
+            ("random", self.random_fraction),
+            ("corridor", self.corridor_fraction),
+            ("obstacles", self.obstacle_fraction),
+        )
+        return f"{robots}: " + ", ".join(f"{name} {p:g}" for name, p in shares if p > 0.0)
+
+    def _circle(self) -> CircleScenario:
+        return CircleScenario(
             num_robots=self.num_robots,
             radius=self.circle_radius,
             random_rotation=self.random_rotation,
             position_jitter=self.position_jitter,
             min_robots=self.min_robots,
         )
-        if self.random_fraction <= 0.0:
-            return circle
-        random = RandomScenario(num_robots=self.num_robots, size=self.random_size)
-        if self.layout_pool > 0:
-            random = PooledScenario(random, size=self.layout_pool)
-        if self.random_fraction >= 1.0:
-            return random
-        return MixtureScenario((circle, random), (1.0 - self.random_fraction, self.random_fraction))
+
+    def _pooled(self, scenario: RandomScenario) -> Scenario:
+        return PooledScenario(scenario, size=self.layout_pool) if self.layout_pool > 0 else scenario
 
 
 @dataclasses.dataclass(frozen=True)
@@ -231,6 +291,10 @@ class TrainConfig:
       kappa: neighbour slots in the observation.
       checkpoint_every: save the full training state every this many iterations.
       max_minutes: stop (with a final checkpoint) after this wall time; None: no limit.
+      init_policy: fine-tuning: every learner starts from this policy's parameters (a
+        shipped policy's name, a policy file or directory, or a run directory: its best
+        policy) instead of a random initialisation, with fresh optimiser states; its
+        network must be this config's. None: random initialisation.
     """
 
     name: str = "default"
@@ -244,6 +308,7 @@ class TrainConfig:
     kappa: int = 5
     checkpoint_every: int = 20
     max_minutes: float | None = None
+    init_policy: str | None = None
 
     def __post_init__(self) -> None:
         # The name is the run directory under runs/: one safe path component.
@@ -259,6 +324,13 @@ class TrainConfig:
         )
         if self.max_minutes is not None:
             check_range("TrainConfig", "max_minutes", self.max_minutes, 0.0, 10.0**6, low_open=True)
+        if self.init_policy is not None and (
+            not isinstance(self.init_policy, str) or not self.init_policy.strip()
+        ):
+            raise ConfigError(
+                f"TrainConfig.init_policy must be a policy name or path, or None; got "
+                f"{self.init_policy!r}"
+            )
         for index, stage in enumerate(self.stages):
             if stage.env is not None and stage.env.action_scale != self.env.action_scale:
                 raise ConfigError(
@@ -448,8 +520,10 @@ def gpu_config(**overrides: Any) -> TrainConfig:
     4,800) while each minibatch holds 8x the samples (the gradient noise, not the step
     count, is what a wide batch buys), at the default's learning rates. The moving
     average spans about 10 iterations (each one is 64 of the default's), validation and
-    checkpoints come every 10 iterations, and there is no candidate selection (train
-    seeds together with ``--sweep seeds=0:4`` instead). Runs unchanged on a CPU, slowly
+    checkpoints come every 10 iterations, there is no candidate selection (train seeds
+    together with ``--sweep seeds=0:4`` instead), and the auto-reset draws 64 shared reset
+    states per step (``ppo.resets_per_step``) instead of one per environment. Runs
+    unchanged on a CPU, slowly
     (BENCHMARKS.md "Scaling" gives the time per iteration).
     """
     base = default_config()
@@ -465,6 +539,9 @@ def gpu_config(**overrides: Any) -> TrainConfig:
         minibatches=8 * base.ppo.minibatches,
         total_iterations=sum(stage.iterations for stage in stages),
         ema_decay=0.9,
+        # Optimistic resets: 64 shared reset draws per step instead of one per
+        # environment; a few of 512-1,024 episodes end in a step (BENCHMARKS.md section 1).
+        resets_per_step=64,
     )
     values: dict[str, Any] = dict(
         name="gpu",
@@ -473,6 +550,37 @@ def gpu_config(**overrides: Any) -> TrainConfig:
         validation=ValidationConfig(every=10, episodes=100),
         selection=SelectionConfig(),
         checkpoint_every=10,
+    )
+    values.update(overrides)
+    return dataclasses.replace(base, **values)
+
+
+def scenes_config(**overrides: Any) -> TrainConfig:
+    """Fine-tune the shipped ``default`` policy on mixed scenes: 400 iterations of the
+    default's stage 3 (10-20 robots, its simulator settings and 16 environments) with
+    30 % of the episodes from the random scenario, 15 % from the randomised corridor,
+    15 % from the obstacle scene and the rest from the circle, at a tenth of the
+    learning rate (annealed over the 400 iterations), validated on random episodes
+    every 100 iterations. No candidate selection: there is one starting point.
+    """
+    base = default_config()
+    stage = dataclasses.replace(
+        base.stages[2],
+        iterations=400,
+        lr_scale=0.1,
+        random_fraction=0.3,
+        corridor_fraction=0.15,
+        obstacle_fraction=0.15,
+        layout_pool=4096,
+    )
+    values: dict[str, Any] = dict(
+        name="scenes",
+        init_policy="default",
+        stages=(stage,),
+        ppo=dataclasses.replace(base.ppo, total_iterations=stage.iterations),
+        selection=SelectionConfig(),
+        validation=ValidationConfig(every=100, episodes=100, scenario="random"),
+        checkpoint_every=100,
     )
     values.update(overrides)
     return dataclasses.replace(base, **values)
@@ -520,6 +628,7 @@ PRESETS = {
     "default": default_config,
     "gpu": gpu_config,
     "paper": paper_config,
+    "scenes": scenes_config,
     "smoke": smoke_config,
 }
 

@@ -566,3 +566,53 @@ class NavigationEnv:
         next_obs = jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_obs, obs)
         info = {**info, "final_observation": obs}
         return next_obs, next_state, reward, terminated, truncated, info
+
+    def step_batch(
+        self, key: Array, state: EnvState, action: Array, params: EnvParams, resets: int = 0
+    ) -> tuple[Observation, EnvState, Array, Array, Array, dict[str, Array]]:
+        """:meth:`step` over a leading environment axis ``B``, optionally with shared
+        ("optimistic") resets.
+
+        ``resets = 0``: every environment draws its own reset (``vmap`` of :meth:`step`
+        over ``jax.random.split(key, B)``), so every step pays B reset layouts and their
+        observations although only the few environments whose episode ended use one.
+        ``resets = R > 0``: R reset states are drawn per step for the whole batch and the
+        environments whose episode ended take them in turn (the k-th of them, in env
+        order, takes draw ``k mod R``). While at most R episodes end in one step, every
+        new episode is an independent draw, exactly as with ``resets = 0`` (not the same
+        draws: the keys differ); beyond that, episodes that end in the same step share a
+        layout and initial headings. Episodes of ~100 steps end at about B / 100 per step,
+        so ``R = B / 16`` almost never shares and drops most of the reset's cost.
+
+        Args:
+          key: one PRNG key for the whole batch.
+          state, action: with a leading ``B`` axis (:meth:`step`'s shapes otherwise).
+          params: :class:`EnvParams`, shared by every environment.
+          resets: reset draws per step (0: one per environment).
+
+        Returns:
+          :meth:`step`'s outputs with a leading ``B`` axis.
+        """
+        batch = state.step.shape[0]
+        if resets <= 0:
+            keys = jax.random.split(key, batch)
+            return jax.vmap(self.step, in_axes=(0, 0, 0, None))(keys, state, action, params)
+        k_step, k_reset = jax.random.split(key)
+        obs, new_state, reward, terminated, truncated, info = jax.vmap(
+            self.step_env, in_axes=(0, 0, 0, None)
+        )(jax.random.split(k_step, batch), state, action, params)
+        count = min(resets, batch)
+        reset_obs, reset_state = jax.vmap(self.reset, in_axes=(0, None))(
+            jax.random.split(k_reset, count), params
+        )
+        done = info["episode_done"]
+        draw = (jnp.cumsum(done) - 1) % count
+
+        def pick(fresh: Array, kept: Array) -> Array:
+            where = done.reshape(done.shape + (1,) * (kept.ndim - 1))
+            return jnp.where(where, fresh[draw], kept)
+
+        next_state = jax.tree.map(pick, reset_state, new_state)
+        next_obs = jax.tree.map(pick, reset_obs, obs)
+        info = {**info, "final_observation": obs}
+        return next_obs, next_state, reward, terminated, truncated, info

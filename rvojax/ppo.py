@@ -89,6 +89,9 @@ class PPOConfig:
       ema_decay: per-iteration decay of an exponential moving average of the parameters
         (Polyak averaging), the parameters that validation scores and a run ships; 0
         keeps a copy of the learner's own parameters.
+      resets_per_step: reset states drawn per rollout step for the whole batch
+        (:meth:`~rvojax.env.NavigationEnv.step_batch`'s optimistic resets), e.g.
+        ``num_envs // 16`` for wide batches; 0: one per environment (exact auto-reset).
     """
 
     num_envs: int = 64
@@ -115,6 +118,7 @@ class PPOConfig:
     bootstrap_truncation: bool = True
     reward_scale: float = 1.0
     ema_decay: float = 0.0
+    resets_per_step: int = 0
 
     def __post_init__(self) -> None:
         o = "PPOConfig"
@@ -128,6 +132,7 @@ class PPOConfig:
             "total_iterations",
         ):
             check_range(o, name, getattr(self, name), 1, 10**7, integer=True)
+        check_range(o, "resets_per_step", self.resets_per_step, 0, 10**7, integer=True)
         check_range(o, "gamma", self.gamma, 0.0, 1.0)
         check_range(o, "gae_lambda", self.gae_lambda, 0.0, 1.0)
         check_range(o, "clip_eps", self.clip_eps, 0.0, 10.0, low_open=True)
@@ -296,21 +301,21 @@ def rollout(
     key: Array,
     num_steps: int,
     reward_scale: float = 1.0,
+    resets: int = 0,
 ) -> tuple[EnvState, Observation, Transition, EpisodeCounters]:
-    """Run the stochastic policy for ``num_steps`` in every environment (auto-reset).
+    """Run the stochastic policy for ``num_steps`` in every environment (auto-reset,
+    with ``resets`` shared reset draws per step: :meth:`NavigationEnv.step_batch`).
 
     ``env_state``/``obs`` carry a leading env axis ``B``. Returns the final env state and
     observation, the ``(T, B, N)`` transitions and the episode outcomes.
     """
-    batch = env_state.step.shape[0]
-    step_fn = jax.vmap(env.step, in_axes=(0, 0, 0, None))
 
     def one_step(carry, step_key):
         env_state, obs, counters = carry
         k_act, k_env = jax.random.split(step_key)
         action, log_prob, value = sample_action(network, params, obs, k_act)
-        next_obs, next_state, reward, terminated, truncated, info = step_fn(
-            jax.random.split(k_env, batch), env_state, action, env_params
+        next_obs, next_state, reward, terminated, truncated, info = env.step_batch(
+            k_env, env_state, action, env_params, resets
         )
         done = info["episode_done"]
         counters = EpisodeCounters(
@@ -808,6 +813,7 @@ def make_iteration(
             k_roll,
             config.rollout_steps,
             config.reward_scale,
+            config.resets_per_step,
         )
         batch = make_batch(network, train_state.params, transitions, obs, config)
         train_state, metrics = update(rule, train_state, batch, k_update, hypers)

@@ -333,6 +333,7 @@ def plot_trajectories(
     radius: np.ndarray | float = 0.2,
     active: np.ndarray | None = None,
     segments: np.ndarray | None = None,
+    discs: np.ndarray | None = None,
     collided: np.ndarray | None = None,
     arrival_step: np.ndarray | None = None,
     marker_every: int = 10,
@@ -346,7 +347,8 @@ def plot_trajectories(
     Each robot's path in its own colour, fading from light (start) to full colour
     (end), with a dot every ``marker_every`` steps (dense dots = slow), its start drawn as
     a hollow body disc, its goal as a star and its final pose as a filled disc; robots
-    that collided end in a red cross. Walls are thick black lines.
+    that collided end in a red cross. Walls are thick black lines, static discs grey
+    hatched discs.
 
     Args:
       positions: ``(T + 1, N, 2)`` positions (m), row 0 the start.
@@ -354,6 +356,7 @@ def plot_trajectories(
       radius: body radii, scalar or ``(N,)`` (m).
       active: ``(N,)`` robot slots to draw (default all).
       segments: ``(S, 2, 2)`` walls (m).
+      discs: ``(M, 3)`` static discs ``[x, y, radius]`` (m).
       collided: ``(N,)`` robots that collided.
       arrival_step: ``(N,)`` step of arrival (0: never); the path is cut there.
       marker_every: steps between time dots (0: none).
@@ -388,6 +391,7 @@ def plot_trajectories(
         for a, b in np.asarray(segments, np.float64):
             ax.plot([a[0], b[0]], [a[1], b[1]], color="0.1", linewidth=4, zorder=1)
             points.append(np.stack([a, b]))
+    points += _draw_static_discs(ax, discs)
     allp = np.concatenate(points)
     lo, hi = allp.min(0) - 0.8, allp.max(0) + 0.8
     ax.set_xlim(lo[0], hi[0])
@@ -404,6 +408,18 @@ def plot_trajectories(
         if path is not None:
             return _finish(fig, path, dpi)
     return ax
+
+
+def _draw_static_discs(ax: Axes, discs: np.ndarray | None) -> list[np.ndarray]:
+    """Grey hatched static discs ``(M, 3)`` ``[x, y, r]``; their bounding boxes, to keep
+    in view."""
+    boxes = []
+    for x, y, r in np.asarray(np.zeros((0, 3)) if discs is None else discs, np.float64).reshape(
+        -1, 3
+    ):
+        ax.add_patch(Circle((x, y), r, facecolor="0.55", edgecolor="0.1", hatch="//", zorder=1))
+        boxes.append(np.array([[x - r, y - r], [x + r, y + r]]))
+    return boxes
 
 
 def trajectory_title(scenario: str, trajectory: Mapping[str, Any]) -> str:
@@ -430,7 +446,7 @@ def plot_trajectory_panels(
     Args:
       panels: ``(scenario, trajectory)`` pairs; a trajectory is the dict kept by
         :class:`rvojax.evaluation.SettingResult` (``positions``, ``goal``, ``radius``,
-        ``active``, ``segments``, ``collided``, ``arrival_step``, ``arrived``,
+        ``active``, ``segments``, ``discs``, ``collided``, ``arrival_step``, ``arrived``,
         ``success``, ``length``).
       path: PNG to write; ``None`` returns the figure.
       policy: policy name for the figure title.
@@ -444,6 +460,7 @@ def plot_trajectory_panels(
             radius=t["radius"],
             active=t["active"],
             segments=t.get("segments"),
+            discs=t.get("discs"),
             collided=t.get("collided"),
             arrival_step=t.get("arrival_step"),
             title=trajectory_title(scenario, t),
@@ -1157,10 +1174,7 @@ class _EpisodeDrawing:
         for a, b in segments.reshape(-1, 2, 2):
             ax.plot([a[0], b[0]], [a[1], b[1]], color="0.1", linewidth=4, zorder=1)
             points.append(np.stack([a, b]))
-        discs = np.asarray(trajectory.get("discs", np.zeros((0, 3))), np.float64)
-        for x, y, r in discs.reshape(-1, 3):
-            ax.add_patch(Circle((x, y), r, facecolor="0.55", edgecolor="0.1", hatch="//"))
-            points.append(np.array([[x - r, y - r], [x + r, y + r]]))
+        points += _draw_static_discs(ax, trajectory.get("discs"))
         allp = np.concatenate(points)
         lo, hi = allp.min(0) - 0.8, allp.max(0) + 0.8
         ax.set_xlim(lo[0], hi[0])

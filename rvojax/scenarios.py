@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from rvojax.validation import ConfigError, check_finite_array, check_range
+from rvojax.validation import ConfigError, check_finite_array, check_range, is_concrete_number
 
 Array = jax.Array
 
@@ -243,16 +243,18 @@ class CircleScenario:
         layout = make_layout(
             start, goal, _random_headings(k_head, n), self.body_radius, self.num_slots
         )
-        if self.min_robots is None:
-            return layout
-        # Robots beyond the drawn count are parked like padding slots.
-        used = jnp.arange(layout.num_slots) < count
-        park = _parking(0, layout.num_slots)
-        return layout.replace(
-            start=jnp.where(used[:, None], layout.start, park),
-            goal=jnp.where(used[:, None], layout.goal, park),
-            active=layout.active & used,
-        )
+        return layout if self.min_robots is None else _keep_robots(layout, count)
+
+
+def _keep_robots(layout: Layout, count: Array) -> Layout:
+    """``layout`` with the robots from slot ``count`` on parked like padding slots."""
+    used = jnp.arange(layout.num_slots) < count
+    park = _parking(0, layout.num_slots)
+    return layout.replace(
+        start=jnp.where(used[:, None], layout.start, park),
+        goal=jnp.where(used[:, None], layout.goal, park),
+        active=layout.active & used,
+    )
 
 
 def _lattice_capacity(size: float, min_distance: float) -> int:
@@ -263,7 +265,8 @@ def _lattice_capacity(size: float, min_distance: float) -> int:
 @dataclasses.dataclass(frozen=True)
 class RandomScenario:
     """Starts and goals uniform in a square, every pair of the ``2N`` points at least
-    ``min_distance`` apart, drawn anew at each reset.
+    ``min_distance`` apart, drawn anew at each reset; optionally static disc obstacles
+    among them.
 
     Points are placed one at a time by rejection sampling with a fixed budget of
     ``candidates`` uniform draws per point on average. In the rare case that the budget
@@ -271,12 +274,21 @@ class RandomScenario:
     falls back to a jittered lattice that satisfies the spacing by construction, so the
     constraint always holds.
 
+    With ``discs > 0`` the disc centres are drawn as further points of the same set, so
+    every start and goal is at least ``min_distance`` from every disc centre, hence more
+    than ``body_radius`` clear of every disc (the radii are below ``min_distance -
+    body_radius``): no robot starts touching a disc or has its goal inside one. Discs
+    may touch each other; a robot may find its way between two of them blocked.
+
     Attributes:
       num_robots: active robots.
       size: side of the square (m), centred on the origin.
-      min_distance: minimum distance between any two of the 2N start/goal points (m).
+      min_distance: minimum distance between any two of the 2N start/goal points (and
+        disc centres) (m).
       body_radius: robot body radius (m).
       candidates: uniform draws per point in the rejection stream.
+      discs: static disc obstacles per episode.
+      disc_radius: ``(low, high)``: each disc's radius is uniform in it (m).
       slots: robot slots (>= num_robots).
     """
 
@@ -285,6 +297,8 @@ class RandomScenario:
     min_distance: float = 1.0
     body_radius: float = 0.2
     candidates: int = 6
+    discs: int = 0
+    disc_radius: tuple[float, float] = (0.2, 0.5)
     slots: int | None = None
 
     def __post_init__(self) -> None:
@@ -301,14 +315,34 @@ class RandomScenario:
             MAX_EXTENT,
             low_open=True,
         )
+        check_range(owner, "discs", self.discs, 0, MAX_ROBOTS, integer=True)
+        if self.discs:
+            self._check_disc_radius(owner)
         capacity = _lattice_capacity(self.size, self.min_distance)
-        if 2 * self.num_robots > capacity:
+        if self.num_points > capacity:
             raise ConfigError(
-                f"RandomScenario: {2 * self.num_robots} start/goal points at least "
-                f"{self.min_distance} m apart cannot be guaranteed in a {self.size} m square "
-                f"(at most {capacity} on the spacing lattice, i.e. num_robots <= {capacity // 2}). "
-                "Use a larger size, a smaller min_distance or fewer robots."
+                f"RandomScenario: {self.num_points} start/goal points (and disc centres) at "
+                f"least {self.min_distance} m apart cannot be guaranteed in a {self.size} m "
+                f"square (at most {capacity} on the spacing lattice, i.e. num_robots <= "
+                f"{(capacity - self.discs) // 2} with {self.discs} discs). Use a larger size, "
+                "a smaller min_distance, fewer robots or fewer discs."
             )
+
+    def _check_disc_radius(self, owner: str) -> None:
+        radius = self.disc_radius
+        pair = isinstance(radius, (tuple, list)) and len(radius) == 2
+        if not pair or not all(is_concrete_number(r) for r in radius):
+            raise ConfigError(f"{owner}.disc_radius must be a (low, high) pair, got {radius!r}")
+        radius = (float(radius[0]), float(radius[1]))
+        object.__setattr__(self, "disc_radius", radius)
+        limit = self.min_distance - self.body_radius
+        check_range(owner, "disc_radius[0]", radius[0], 0.0, limit, low_open=True, high_open=True)
+        check_range(owner, "disc_radius[1]", radius[1], radius[0], limit, high_open=True)
+
+    @property
+    def num_points(self) -> int:
+        """Points drawn per reset: starts, goals and disc centres."""
+        return 2 * self.num_robots + self.discs
 
     @property
     def num_slots(self) -> int:
@@ -320,16 +354,17 @@ class RandomScenario:
 
     @property
     def num_discs(self) -> int:
-        return 0
+        return self.discs
 
     def sample_points(self, key: Array) -> Array:
-        """``(2N, 2)`` points in the square, pairwise at least ``min_distance`` apart.
+        """``(num_points, 2)`` points in the square, pairwise at least ``min_distance``
+        apart (``num_points = 2N + discs``).
 
-        Random sequential addition over a stream of ``candidates * 2N`` uniform draws:
+        Random sequential addition over a stream of ``candidates * num_points`` draws:
         each draw is kept iff it keeps the spacing to the points kept before it, which is
         exactly per-point rejection sampling with a bounded number of tries.
         """
-        count = 2 * self.num_robots
+        count = self.num_points
         half = 0.5 * self.size
         min_sq = self.min_distance**2
         k_stream, k_fallback = jax.random.split(key)
@@ -355,7 +390,7 @@ class RandomScenario:
         per_side = math.floor(self.size / self.min_distance + 1e-9) + 1
         spacing = self.size / max(per_side - 1, 1)
         k_perm, k_jit = jax.random.split(key)
-        cells = jax.random.permutation(k_perm, per_side * per_side)[: 2 * self.num_robots]
+        cells = jax.random.permutation(k_perm, per_side * per_side)[: self.num_points]
         grid = jnp.stack([cells % per_side, cells // per_side], -1).astype(jnp.float32)
         points = -0.5 * self.size + spacing * grid
         slack = 0.5 * max(spacing - self.min_distance, 0.0)
@@ -366,29 +401,54 @@ class RandomScenario:
         k_points, k_head = jax.random.split(key)
         points = self.sample_points(k_points)
         n = self.num_robots
+        disc_radius = None
+        if self.discs:
+            low, high = self.disc_radius
+            k_radius = jax.random.fold_in(key, 1)
+            disc_radius = jax.random.uniform(k_radius, (self.discs,), minval=low, maxval=high)
         return make_layout(
-            points[:n], points[n:], _random_headings(k_head, n), self.body_radius, self.num_slots
+            points[:n],
+            points[n : 2 * n],
+            _random_headings(k_head, n),
+            self.body_radius,
+            self.num_slots,
+            disc_position=points[2 * n :] if self.discs else None,
+            disc_radius=disc_radius,
         )
 
 
 @dataclasses.dataclass(frozen=True)
 class CorridorScenario:
-    """Two facing groups in a corridor between two walls, each robot heading for the
-    mirror image of its start (the groups swap ends).
+    """Two facing groups in a corridor between two walls, each group heading for the
+    other's end.
 
     The corridor runs along x, walls at ``y = +-width/2`` from ``x = -length/2`` to
     ``length/2``. Each group stands in ranks across the corridor, ``spacing`` apart, the
     first rank at ``|x| = row_offset``; the left group (``ceil(N/2)`` robots) faces +x and
-    the right group faces -x.
+    the right group faces -x. The goal slots are the mirror images of the group's start
+    slots (``x -> -x``): without ``shuffle_goals`` each robot heads for its own mirror
+    image, with it for a uniformly random one of its group's (a random robot order, so
+    paths cross inside a group too).
+
+    The randomness a protocol needs comes from ``position_jitter`` (independent uniform
+    noise on every start and goal), ``shuffle_goals`` and ``width_jitter`` (the walls
+    moved apart by a uniform amount in ``[0, width_jitter]`` at each reset; the ranks
+    stay placed for ``width``). With none of them every reset gives the same layout.
 
     Attributes:
       num_robots: active robots.
       length: wall length (m).
-      width: distance between the walls (m).
+      width: distance between the walls (m), the narrowest with ``width_jitter``.
       row_offset: ``|x|`` of each group's front rank (m).
       spacing: distance between robots in a rank and between ranks (m).
-      wall_clearance: minimum distance from a start to a wall (m).
+      wall_clearance: minimum distance from a start slot to a wall (m).
       body_radius: robot body radius (m).
+      position_jitter: uniform start and goal noise per axis (m).
+      shuffle_goals: give each robot a random goal slot of its group.
+      width_jitter: the corridor's extra width, uniform in ``[0, width_jitter]`` (m).
+      min_robots: if set, each reset draws the robot count uniformly from
+        ``[min_robots, num_robots]`` and lines up that many (the other slots stay
+        inactive), as :class:`CircleScenario` does.
       slots: robot slots (>= num_robots).
     """
 
@@ -399,6 +459,10 @@ class CorridorScenario:
     spacing: float = 1.0
     wall_clearance: float = 0.5
     body_radius: float = 0.2
+    position_jitter: float = 0.0
+    shuffle_goals: bool = False
+    width_jitter: float = 0.0
+    min_robots: int | None = None
     slots: int | None = None
 
     def __post_init__(self) -> None:
@@ -406,21 +470,33 @@ class CorridorScenario:
         _check_slots(owner, self.num_robots, self.slots)
         _check_lengths(owner, self, ("length", "width", "row_offset", "spacing", "wall_clearance"))
         _check_body_radius(owner, self.body_radius)
-        if self.spacing <= 2 * self.body_radius:
+        check_range(owner, "position_jitter", self.position_jitter, 0.0, MAX_EXTENT)
+        check_range(owner, "width_jitter", self.width_jitter, 0.0, MAX_EXTENT)
+        if not isinstance(self.shuffle_goals, (bool, np.bool_)):
+            raise ConfigError(
+                f"{owner}.shuffle_goals must be True or False, got {self.shuffle_goals!r}"
+            )
+        if self.min_robots is not None:
+            check_range(owner, "min_robots", self.min_robots, 1, self.num_robots, integer=True)
+        jitter = self.position_jitter
+        # Two slots' noise moves them together by at most sqrt(2) * jitter each.
+        closest = self.spacing - 2.0 * math.sqrt(2.0) * jitter
+        if closest <= 2 * self.body_radius:
             raise ConfigError(
                 f"CorridorScenario.spacing = {self.spacing} must exceed twice body_radius "
-                f"({2 * self.body_radius})"
+                f"({2 * self.body_radius}) plus the jitter's 2*sqrt(2)*position_jitter "
+                f"({2.0 * math.sqrt(2.0) * jitter:.3f})"
             )
-        if self.num_robots > 1 and self.row_offset <= self.body_radius:
+        if self.num_robots > 1 and self.row_offset - math.sqrt(2.0) * jitter <= self.body_radius:
             raise ConfigError(
                 f"CorridorScenario.row_offset = {self.row_offset} must exceed body_radius "
-                f"({self.body_radius}): the two front ranks face each other at x = "
-                f"+-row_offset and would overlap"
+                f"({self.body_radius}) plus sqrt(2)*position_jitter: the two front ranks "
+                "face each other at x = +-row_offset and would overlap"
             )
-        if self.wall_clearance <= self.body_radius:
+        if self.wall_clearance - jitter <= self.body_radius:
             raise ConfigError(
                 f"CorridorScenario.wall_clearance = {self.wall_clearance} must exceed "
-                f"body_radius ({self.body_radius})"
+                f"body_radius ({self.body_radius}) plus position_jitter ({jitter})"
             )
         if self.per_rank < 1:
             raise ConfigError(
@@ -428,6 +504,8 @@ class CorridorScenario:
                 f"wall_clearance {self.wall_clearance} m"
             )
         ranks = math.ceil(math.ceil(self.num_robots / 2) / self.per_rank)
+        # The jitter is below wall_clearance - body_radius (checked above): a jittered
+        # robot still starts between the walls' ends.
         depth = self.row_offset + (ranks - 1) * self.spacing
         if depth + self.wall_clearance > 0.5 * self.length:
             raise ConfigError(
@@ -454,36 +532,52 @@ class CorridorScenario:
     def num_discs(self) -> int:
         return 0
 
-    def _group(self, count: int, direction: float) -> np.ndarray:
-        points = []
-        for index in range(count):
-            rank, slot = divmod(index, self.per_rank)
-            in_rank = min(self.per_rank, count - rank * self.per_rank)
-            y = (slot - 0.5 * (in_rank - 1)) * self.spacing
-            x = direction * (self.row_offset + rank * self.spacing)
-            points.append((x, y))
-        return np.asarray(points, np.float32).reshape(count, 2)
+    def start_slots(self, count: Array | int) -> tuple[Array, Array]:
+        """``(N, 2)`` start slots of ``count`` robots (slot ``i`` for robot ``i``; rows past
+        ``count`` are unused) and ``(N,)`` bool, True for the right group."""
+        i = jnp.arange(self.num_robots)
+        left = (count + 1) // 2
+        right = i >= left
+        index = jnp.where(right, i - left, i)
+        group = jnp.where(right, count - left, left)
+        rank, slot = index // self.per_rank, index % self.per_rank
+        in_rank = jnp.minimum(self.per_rank, group - rank * self.per_rank)
+        y = (slot - 0.5 * (in_rank - 1)) * self.spacing
+        x = jnp.where(right, 1.0, -1.0) * (self.row_offset + rank * self.spacing)
+        return jnp.stack([x, y], -1).astype(jnp.float32), right
 
     def __call__(self, key: Array) -> Layout:
-        del key  # the corridor is deterministic
-        left = self._group(math.ceil(self.num_robots / 2), -1.0)
-        right = self._group(self.num_robots // 2, 1.0)
-        start = np.concatenate([left, right])
-        goal = start * np.array([-1.0, 1.0], np.float32)
-        heading = np.concatenate([np.zeros(len(left)), np.full(len(right), np.pi)])
-        half_l, half_w = 0.5 * self.length, 0.5 * self.width
-        walls = np.array(
-            [[[-half_l, half_w], [half_l, half_w]], [[-half_l, -half_w], [half_l, -half_w]]],
-            np.float32,
+        k_count, k_order, k_jit, k_width = jax.random.split(key, 4)
+        n = self.num_robots
+        count = (
+            n
+            if self.min_robots is None
+            else jax.random.randint(k_count, (), self.min_robots, n + 1)
         )
-        return make_layout(
-            jnp.asarray(start),
-            jnp.asarray(goal),
-            jnp.asarray(heading, jnp.float32),
-            self.body_radius,
-            self.num_slots,
-            segment=jnp.asarray(walls),
+        start, right = self.start_slots(count)
+        if self.shuffle_goals:
+            # Sorting by group (left, right, unused), ties broken at random, lists each
+            # group's slots in a random order where the group's own rows are.
+            group = jnp.where(jnp.arange(n) >= count, 2, right.astype(jnp.int32))
+            order = jnp.argsort(group + 0.5 * jax.random.uniform(k_order, (n,)))
+            goal = start[order] * jnp.array([-1.0, 1.0])
+        else:
+            goal = start * jnp.array([-1.0, 1.0])
+        if self.position_jitter > 0:
+            noise = jax.random.uniform(
+                k_jit, (2, n, 2), minval=-self.position_jitter, maxval=self.position_jitter
+            )
+            start, goal = start + noise[0], goal + noise[1]
+        heading = jnp.where(right, jnp.pi, 0.0)
+        half_l = 0.5 * self.length
+        half_w = 0.5 * self.width
+        if self.width_jitter > 0:
+            half_w = half_w + 0.5 * jax.random.uniform(k_width, (), maxval=self.width_jitter)
+        walls = jnp.array([[[-1.0, 1.0], [1.0, 1.0]], [[-1.0, -1.0], [1.0, -1.0]]]) * jnp.stack(
+            [half_l, half_w]
         )
+        layout = make_layout(start, goal, heading, self.body_radius, self.num_slots, segment=walls)
+        return layout if self.min_robots is None else _keep_robots(layout, count)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -827,11 +921,23 @@ def _drawn_layouts(base: Scenario, size: int, seed: int) -> Layout:
     return jax.tree.map(lambda *xs: np.concatenate(xs)[:size], *parts)
 
 
-SCENARIOS = {"circle": CircleScenario, "random": RandomScenario, "corridor": CorridorScenario}
+# The obstacle scene: the random scenario with static discs among its points.
+OBSTACLE_DISCS = 8
+# The corridor with the randomness a protocol needs (the evaluation's and the training
+# stages' corridor): every start and goal jittered by up to 0.15 m per axis, each robot
+# given a random goal slot of its group.
+RANDOMISED_CORRIDOR = {"position_jitter": 0.15, "shuffle_goals": True}
+SCENARIOS = {
+    "circle": CircleScenario,
+    "random": RandomScenario,
+    "corridor": CorridorScenario,
+    "obstacles": functools.partial(RandomScenario, discs=OBSTACLE_DISCS),
+}
 
 
 def make_scenario(name: str, num_robots: int, **kwargs) -> Scenario:
-    """Build a named scenario (``circle``, ``random`` or ``corridor``) with ``num_robots``."""
+    """Build a named scenario (``circle``, ``random``, ``corridor`` or ``obstacles``: the
+    random scenario with :data:`OBSTACLE_DISCS` static discs) with ``num_robots``."""
     if name not in SCENARIOS:
         raise ConfigError(f"unknown scenario {name!r}; choose one of {sorted(SCENARIOS)}")
     return SCENARIOS[name](num_robots=num_robots, **kwargs)

@@ -35,11 +35,13 @@ from rvojax.config import (
 from rvojax.networks import NetworkConfig
 from rvojax.policy import read_policy
 from rvojax.ppo import PPOConfig
+from rvojax.scenarios import OBSTACLE_DISCS, RANDOMISED_CORRIDOR
 from rvojax.serialization import from_dict, to_dict
+from rvojax.training import selection
 
 
 def test_presets_are_registered():
-    assert set(PRESETS) == {"default", "gpu", "paper", "smoke"}
+    assert set(PRESETS) == {"default", "gpu", "paper", "scenes", "smoke"}
     for name, build in PRESETS.items():
         config = preset(name)
         assert config == build()
@@ -66,6 +68,26 @@ def test_gpu_preset_is_the_default_recipe_at_64x_the_batch():
         samples = lambda p: p.num_envs * p.rollout_steps / p.minibatches
         assert samples(wide_ppo) == 8 * samples(narrow_ppo)
     assert gpu.ppo.total_iterations == gpu.total_iterations
+    assert (gpu.ppo.resets_per_step, base.ppo.resets_per_step) == (64, 0)
+
+
+def test_scenes_preset_fine_tunes_the_shipped_policy_on_mixed_scenes():
+    scenes, base = preset("scenes"), default_config()
+    assert scenes.init_policy == "default" and len(scenes.stages) == 1
+    stage, stage3 = scenes.stages[0], base.stages[2]
+    assert (stage.num_robots, stage.min_robots, stage.env, stage.num_envs) == (
+        stage3.num_robots,
+        stage3.min_robots,
+        stage3.env,
+        stage3.num_envs,
+    )
+    others = stage.random_fraction + stage.corridor_fraction + stage.obstacle_fraction
+    assert 0 < others < 1 and stage.layout_pool > 0 and stage.lr_scale < stage3.lr_scale
+    assert scenes.ppo.total_iterations == stage.iterations == scenes.total_iterations
+    assert scenes.validation.scenario == "random" and scenes.selection.candidates == 1
+    # The policy it starts from fits its network (raises otherwise).
+    assert (scenes.network, scenes.kappa) == (base.network, base.kappa)
+    selection.initial_policy_params(scenes)
 
 
 def test_unknown_preset():
@@ -149,6 +171,33 @@ def test_stage_scenarios():
     mixed = StageConfig(num_robots=4, random_fraction=0.25, layout_pool=64).scenario()
     assert [type(s) for s in mixed.scenarios] == [CircleScenario, PooledScenario]
     assert StageConfig(layout_pool=64).scenario() == StageConfig().scenario()  # circle only
+
+
+def test_stage_scene_mixture():
+    stage = StageConfig(
+        num_robots=12,
+        min_robots=6,
+        random_fraction=0.2,
+        corridor_fraction=0.1,
+        obstacle_fraction=0.3,
+        layout_pool=64,
+    )
+    mixed = stage.scenario()
+    assert [float(w) for w in mixed.probabilities] == pytest.approx([0.4, 0.2, 0.1, 0.3])
+    circle, random, corridor, obstacles = mixed.scenarios
+    assert isinstance(circle, CircleScenario) and circle.min_robots == 6
+    assert random == PooledScenario(RandomScenario(num_robots=12), size=64)
+    assert corridor == CorridorScenario(num_robots=12, min_robots=6, **RANDOMISED_CORRIDOR)
+    assert obstacles == PooledScenario(RandomScenario(12, discs=OBSTACLE_DISCS), size=64)
+    assert (mixed.num_segments, mixed.num_discs) == (2, OBSTACLE_DISCS)
+    assert stage.describe() == "x6-12: circle 0.4, random 0.2, corridor 0.1, obstacles 0.3"
+    # A scene alone, without the circle; members of zero weight are left out.
+    only = StageConfig(num_robots=6, corridor_fraction=1.0).scenario()
+    assert only == CorridorScenario(num_robots=6, **RANDOMISED_CORRIDOR)
+    pair = StageConfig(num_robots=6, obstacle_fraction=0.5).scenario()
+    assert [type(s) for s in pair.scenarios] == [CircleScenario, RandomScenario]
+    assert pair.scenarios[1].num_discs == OBSTACLE_DISCS
+    assert StageConfig(num_robots=10).describe() == "circle x10"
 
 
 def test_stage_ppo_overrides():
@@ -263,6 +312,10 @@ def test_selection_needs_a_stage_after_it():
         (dict(layout_pool=-1), r"StageConfig\.layout_pool"),
         (dict(layout_pool=2.5), r"StageConfig\.layout_pool"),
         (dict(layout_pool=10**6), r"StageConfig\.layout_pool"),
+        (dict(corridor_fraction=1.5), r"StageConfig\.corridor_fraction"),
+        (dict(obstacle_fraction=-0.5), r"StageConfig\.obstacle_fraction"),
+        (dict(random_fraction=0.5, corridor_fraction=0.3, obstacle_fraction=0.3), "at most 1"),
+        (dict(num_robots=40, corridor_fraction=0.5), "CorridorScenario.*ranks"),
     ],
 )
 def test_stage_config_validation(kwargs, pattern):
@@ -309,6 +362,8 @@ def test_validation_config_normalises_robots():
         (dict(seed=-1), "seed"),
         (dict(seed=1.5), "seed"),
         (dict(seed=2**32), "seed"),
+        (dict(init_policy=""), "init_policy"),
+        (dict(init_policy=3), "init_policy"),
     ],
 )
 def test_train_config_validation(kwargs, pattern):

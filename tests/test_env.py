@@ -367,6 +367,73 @@ def test_vmap_over_environments():
     assert not np.allclose(batched[1].position[0], batched[1].position[1])
 
 
+_RING = NavigationEnv(CircleScenario(num_robots=4, random_rotation=True))
+
+
+@functools.partial(quick_jit, static_argnames="resets")
+def _ring_step_batch(key, state, action, params, resets):
+    return _RING.step_batch(key, state, action, params, resets)
+
+
+def _ring_batch(batch, ended):
+    """``batch`` ring environments, ``ended`` of them (evenly spread) on their last step."""
+    keys = jax.random.split(jax.random.key(5), batch)
+    _, state = jax.vmap(_RING.reset, in_axes=(0, None))(keys, TRAIN)
+    last = np.zeros(batch, bool)
+    last[np.linspace(0, batch - 1, ended).astype(int)] = ended > 0
+    state = state.replace(step=jnp.where(last, TRAIN.max_steps - 1, 3))
+    action = jnp.asarray(np.random.default_rng(6).uniform(-1, 1, (batch, 4, 2)), jnp.float32)
+    return state, action, last
+
+
+def test_step_batch_without_shared_resets_is_vmapped_step():
+    state, action, _ = _ring_batch(6, 3)
+    key = jax.random.key(9)
+    got = _ring_step_batch(key, state, action, TRAIN, 0)
+    want = quick_jit(jax.vmap(_RING.step, in_axes=(0, 0, 0, None)))(
+        jax.random.split(key, 6), state, action, TRAIN
+    )
+    assert_trees_close(got, want)
+
+
+@pytest.mark.parametrize(("ended", "resets"), [(4, 4), (7, 3)])
+def test_step_batch_shares_reset_draws(ended, resets):
+    batch = 8
+    state, action, last = _ring_batch(batch, ended)
+    obs, new_state, reward, terminated, truncated, info = to_np(
+        _ring_step_batch(jax.random.key(9), state, action, TRAIN, resets)
+    )
+    stepped = to_np(
+        quick_jit(jax.vmap(_RING.step_env, in_axes=(0, 0, 0, None)))(
+            jax.random.split(KEY, batch), state, action, TRAIN
+        )
+    )
+    np.testing.assert_array_equal(info["episode_done"], last)
+    # The step itself is step_env's; so is the observation before any reset.
+    for got, want in zip((reward, terminated, truncated), stepped[2:5], strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
+    assert_trees_close(info["final_observation"], stepped[0])
+    # Unfinished episodes go on; finished ones restart on a fresh ring.
+    assert_trees_close(
+        jax.tree.map(lambda x: x[~last], new_state), jax.tree.map(lambda x: x[~last], stepped[1])
+    )
+    assert_trees_close(
+        jax.tree.map(lambda x: x[~last], obs), jax.tree.map(lambda x: x[~last], stepped[0])
+    )
+    fresh = new_state.position[last]
+    assert np.all(new_state.step[last] == 0)
+    np.testing.assert_allclose(np.linalg.norm(fresh, axis=-1), 4.0, atol=1e-5)
+    np.testing.assert_allclose(new_state.goal[last], -fresh, atol=1e-5)
+    # The k-th finished environment takes draw k mod resets: distinct while they suffice.
+    for i in range(ended):
+        for j in range(i + 1, ended):
+            same = np.allclose(fresh[i], fresh[j])
+            assert same == (i % resets == j % resets), (i, j)
+    # Each new episode's observation is its own state's.
+    observed = quick_jit(jax.vmap(_RING.observe, in_axes=(0, None)))(new_state, TRAIN)
+    assert_trees_close(obs, observed)
+
+
 def test_params_are_vmappable_leaves(scene):
     state = scene([[0.0, 0.0], [1.0, 0.0]])
     stacked = jax.tree.map(

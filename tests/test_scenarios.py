@@ -44,6 +44,12 @@ def batch(scenario, count, seed=0):
     return np_layout(quick_jit(jax.vmap(scenario))(keys))
 
 
+def each(layouts: Layout):
+    """The episodes of a batch of layouts, one :class:`Layout` each."""
+    for i in range(layouts.start.shape[0]):
+        yield jax.tree.map(lambda x, i=i: x[i], layouts)
+
+
 # ---------------------------------------------------------------------------------------
 # Circle
 # ---------------------------------------------------------------------------------------
@@ -179,6 +185,76 @@ def test_corridor_layout(num_robots):
     np.testing.assert_allclose(np.abs(lay.heading[~left]), np.pi, atol=1e-6)
 
 
+def test_corridor_slots_by_hand():
+    # 5 robots, 4 per rank (4 m wide, 0.5 m clearance, 1 m spacing): the left group's 3
+    # in one rank at x = -3.5, centred; the right group's 2 at x = 3.5.
+    lay = np_layout(CorridorScenario(num_robots=5)(jax.random.key(0)))
+    np.testing.assert_allclose(
+        lay.start, [[-3.5, -1.0], [-3.5, 0.0], [-3.5, 1.0], [3.5, -0.5], [3.5, 0.5]]
+    )
+    np.testing.assert_allclose(lay.goal, lay.start * [-1.0, 1.0])
+    # 10 robots: the left group's 5 in two ranks, 4 then 1.
+    lay = np_layout(CorridorScenario(num_robots=10)(jax.random.key(0)))
+    np.testing.assert_allclose(lay.start[:5, 0], [-3.5] * 4 + [-4.5])
+    np.testing.assert_allclose(lay.start[:5, 1], [-1.5, -0.5, 0.5, 1.5, 0.0])
+
+
+def _corridor_draws(count=256, **options):
+    scen = CorridorScenario(num_robots=10, **options)
+    return scen, batch(scen, count)
+
+
+def test_corridor_jitter_stays_within_bounds():
+    jitter = 0.15
+    scen, lays = _corridor_draws(position_jitter=jitter)
+    slots = np_layout(CorridorScenario(num_robots=10)(jax.random.key(0)))
+    for lay in (lays.start - slots.start, lays.goal - slots.goal):
+        assert np.abs(lay).max() <= jitter + 1e-6
+        assert np.abs(lay).max() > 0.9 * jitter  # the noise is used
+    assert np.std(lays.start[:, 0, 0]) > 0.05  # starts differ between episodes
+    for start, goal in zip(lays.start, lays.goal, strict=True):
+        assert pairwise(start).min() > 2 * scen.body_radius
+        assert pairwise(goal).min() > 2 * scen.body_radius
+    # Clear of both walls by more than a body radius, inside the walls' span.
+    assert np.all(2.0 - np.abs(lays.start[..., 1]) > scen.body_radius)
+    assert np.all(np.abs(lays.start[..., 0]) < 6.0 - scen.body_radius)
+
+
+def test_corridor_shuffled_goals_permute_each_group():
+    _, lays = _corridor_draws(count=64, shuffle_goals=True)
+    slots = np_layout(CorridorScenario(num_robots=10)(jax.random.key(0)))
+    mirrored = slots.start * [-1.0, 1.0]
+    identity = 0
+    for lay in each(lays):
+        np.testing.assert_allclose(lay.start, slots.start)
+        for group in (slice(0, 5), slice(5, 10)):
+            got = sorted(map(tuple, np.round(lay.goal[group], 5)))
+            assert got == sorted(map(tuple, np.round(mirrored[group], 5)))
+        identity += np.allclose(lay.goal, mirrored)
+    assert identity < 4  # 1 in 5!^2 draws keeps every robot's own slot
+
+
+def test_corridor_width_jitter_moves_the_walls_apart():
+    _, lays = _corridor_draws(count=128, width_jitter=1.0)
+    half = lays.segment[:, 0, 0, 1]
+    np.testing.assert_allclose(lays.segment[:, 1, 0, 1], -half)
+    assert half.min() >= 2.0 and half.max() <= 2.5
+    assert half.max() - half.min() > 0.4
+    slots = np_layout(CorridorScenario(num_robots=10)(jax.random.key(0)))
+    np.testing.assert_allclose(lays.start, np.broadcast_to(slots.start, lays.start.shape))
+
+
+def test_corridor_random_robot_count():
+    _, lays = _corridor_draws(count=200, min_robots=4)
+    counts = lays.active.sum(axis=1)
+    assert set(counts) == set(range(4, 11))
+    for lay, count in zip(each(lays), counts, strict=True):
+        ref = np_layout(CorridorScenario(num_robots=int(count), slots=10)(jax.random.key(0)))
+        np.testing.assert_allclose(lay.start[:count], ref.start[:count], atol=1e-6)
+        np.testing.assert_array_equal(lay.active, ref.active)
+        assert np.all(np.linalg.norm(lay.start[count:], axis=1) > 1e3)  # parked
+
+
 def test_corridor_infeasible_raises():
     with pytest.raises(ConfigError, match=r"CorridorScenario.*ranks"):
         CorridorScenario(num_robots=40)
@@ -190,6 +266,16 @@ def test_corridor_infeasible_raises():
         CorridorScenario(width=0.5)
     with pytest.raises(ConfigError, match=r"CorridorScenario\.row_offset"):
         CorridorScenario(row_offset=0.1)  # the two front ranks would overlap at the centre
+    with pytest.raises(ConfigError, match=r"CorridorScenario\.spacing.*jitter"):
+        CorridorScenario(position_jitter=0.25)  # neighbours could touch
+    with pytest.raises(ConfigError, match=r"CorridorScenario\.wall_clearance.*jitter"):
+        CorridorScenario(wall_clearance=0.3, position_jitter=0.15)
+    with pytest.raises(ConfigError, match=r"CorridorScenario\.min_robots"):
+        CorridorScenario(num_robots=4, min_robots=5)
+    with pytest.raises(ConfigError, match=r"CorridorScenario\.shuffle_goals"):
+        CorridorScenario(shuffle_goals="yes")
+    with pytest.raises(ConfigError, match=r"CorridorScenario\.width_jitter"):
+        CorridorScenario(width_jitter=-1.0)
 
 
 # ---------------------------------------------------------------------------------------
@@ -297,8 +383,49 @@ def test_mixture_errors():
         MixtureScenario((CircleScenario(num_robots=4),), probabilities=(-1.0,))
 
 
+def test_random_scenario_discs_keep_clear_of_starts_and_goals():
+    scen = RandomScenario(num_robots=10, discs=8)
+    assert scen.num_discs == 8
+    lays = batch(scen, 128)
+    assert lays.disc_position.shape == (128, 8, 2) and lays.disc_mask.all()
+    low, high = scen.disc_radius
+    assert lays.disc_radius.min() >= low and lays.disc_radius.max() <= high
+    assert lays.disc_radius.max() - lays.disc_radius.min() > 0.2
+    for lay in each(lays):
+        points = np.concatenate([lay.start, lay.goal, lay.disc_position])
+        assert pairwise(points).min() >= scen.min_distance - 1e-5
+        robots = np.concatenate([lay.start, lay.goal])
+        gap = np.linalg.norm(robots[:, None] - lay.disc_position[None], axis=-1)
+        assert np.all(gap - lay.disc_radius > scen.body_radius)  # no start or goal in a disc
+        assert np.all(np.abs(points) <= 5.0 + 1e-6)
+
+
+def test_random_scenario_disc_errors():
+    with pytest.raises(ConfigError, match=r"RandomScenario\.disc_radius\[1\]"):
+        RandomScenario(discs=2, disc_radius=(0.2, 0.8))  # reaches a start 1 m away
+    with pytest.raises(ConfigError, match=r"RandomScenario\.disc_radius\[1\]"):
+        RandomScenario(discs=2, disc_radius=(0.4, 0.3))
+    with pytest.raises(ConfigError, match=r"RandomScenario\.disc_radius must be"):
+        RandomScenario(discs=2, disc_radius=0.3)
+    with pytest.raises(ConfigError, match=r"RandomScenario\.discs"):
+        RandomScenario(discs=-1)
+    with pytest.raises(ConfigError, match=r"RandomScenario: 128 start/goal points"):
+        RandomScenario(num_robots=60, discs=8)  # 120 robots' points fit, 128 do not
+
+
+def test_pooled_discs_turn_with_the_robots():
+    pool = PooledScenario(RandomScenario(num_robots=6, discs=4), size=8)
+    lays = batch(pool, 64)
+    for lay in each(lays):
+        points = np.concatenate([lay.start, lay.goal, lay.disc_position])
+        assert pairwise(points).min() >= 1.0 - 1e-5
+
+
 def test_make_scenario():
-    assert set(scenario_names()) == {"circle", "random", "corridor"}
+    assert set(scenario_names()) == {"circle", "random", "corridor", "obstacles"}
+    obstacles = make_scenario("obstacles", 6, size=9.0)
+    assert isinstance(obstacles, RandomScenario) and obstacles.num_discs == 8
+    assert obstacles.size == 9.0
     scen = make_scenario("random", 7, size=12.0)
     assert isinstance(scen, RandomScenario) and scen.num_robots == 7 and scen.size == 12.0
     with pytest.raises(ConfigError, match="unknown scenario"):

@@ -51,7 +51,13 @@ import numpy as np
 
 from rvojax.env import EnvParams
 from rvojax.rollout import EpisodeStats
-from rvojax.scenarios import Layout, Scenario, make_scenario, scenario_names
+from rvojax.scenarios import (
+    RANDOMISED_CORRIDOR,
+    Layout,
+    Scenario,
+    make_scenario,
+    scenario_names,
+)
 from rvojax.validation import ConfigError
 
 Array = jax.Array
@@ -65,7 +71,7 @@ DEFAULT_CONDITIONS = CONDITIONS
 # (``policy_test/policy_test_world.yaml``: ``square: [0, 0, 9, 9]``); the paper says 10 m.
 AUTHORS_RANDOM_SIZE = 9.0
 # Fixed per-scenario stream ids for the episode seeds (never reorder: results depend on them).
-SCENARIO_IDS = {"circle": 0, "random": 1, "corridor": 2}
+SCENARIO_IDS = {"circle": 0, "random": 1, "corridor": 2, "obstacles": 3}
 OTHER_SCENARIO_ID = 99  # user-built scenarios passed to Evaluator.run under another name
 SUMMARY_KEYS = (
     "policy",
@@ -176,8 +182,8 @@ def build_scenario(name: str, robots: int, conditions: str = "physical") -> Scen
         raise EvaluationError(
             f"unknown scenario {name!r}; choose from {', '.join(scenario_names())}"
         )
-    options = {}
-    if conditions == "authors" and name == "random":
+    options: dict[str, Any] = dict(RANDOMISED_CORRIDOR) if name == "corridor" else {}
+    if conditions == "authors" and name in ("random", "obstacles"):
         options["size"] = AUTHORS_RANDOM_SIZE
     try:
         return make_scenario(name, robots, **options)

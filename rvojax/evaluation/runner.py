@@ -108,7 +108,7 @@ def draw_episodes(
 
 def _trajectory(state: EnvState, positions: Array, stats: EpisodeStats) -> dict[str, np.ndarray]:
     """Episode 0's record for the plots: ``positions (T + 1, N, 2)`` up to its end, its
-    layout (goals, radii, active slots, unmasked walls) and outcome."""
+    layout (goals, radii, active slots, unmasked walls and static discs) and outcome."""
     first = _index(state, 0)
     length = int(stats.length[0])
     return dict(
@@ -117,11 +117,20 @@ def _trajectory(state: EnvState, positions: Array, stats: EpisodeStats) -> dict[
         radius=np.asarray(first.radius),
         active=np.asarray(first.active),
         segments=np.asarray(first.segment)[np.asarray(first.segment_mask)],
+        discs=_static_discs(first),
         arrived=np.asarray(stats.arrived[0]),
         collided=np.asarray(stats.collided[0]),
         arrival_step=np.asarray(stats.arrival_step[0]),
         success=np.asarray(stats.success[0]),
         length=np.asarray(length),
+    )
+
+
+def _static_discs(state: EnvState) -> np.ndarray:
+    """``(M, 3)`` ``[x, y, radius]`` of the unmasked static discs of one environment."""
+    mask = np.asarray(state.disc_mask)
+    return np.concatenate(
+        [np.asarray(state.disc_position)[mask], np.asarray(state.disc_radius)[mask, None]], -1
     )
 
 

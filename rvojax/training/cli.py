@@ -31,6 +31,7 @@ CONFIG_FLAGS = (
     ("max_minutes", "max_minutes"),
     ("num_envs", "ppo.num_envs"),
     ("rollout_steps", "ppo.rollout_steps"),
+    ("init_policy", "init_policy"),
 )
 
 
@@ -128,7 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
         choices=sorted(PRESETS),
         help="configuration preset: default (fast, tuned for a CPU; used when not given), "
         "gpu (the default recipe at 64x the batch, for an accelerator), paper (the "
-        "authors' hyperparameters), smoke (seconds, for testing)",
+        "authors' hyperparameters), scenes (the shipped default fine-tuned on random, "
+        "corridor and obstacle scenes), smoke (seconds, for testing)",
     )
     parser.add_argument(
         "--out",
@@ -213,6 +215,14 @@ def _add_config_flags(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         help="steps per environment per PPO iteration (preset value)",
+    )
+    parser.add_argument(
+        "--init-policy",
+        default=None,
+        metavar="POLICY",
+        help="fine-tune: start from this policy's parameters (a shipped name such as "
+        "default, a policy file or directory, or a run directory) instead of a random "
+        "initialisation; its network must be the config's (preset value: none)",
     )
     parser.add_argument(
         "--set",

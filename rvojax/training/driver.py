@@ -103,12 +103,15 @@ def train(
     Raises:
       TrainingDiverged: on NaN/Inf (the last good checkpoint is kept).
       RunWriteError: the run directory refused a write (the last good checkpoint is kept).
-      CheckpointError: on an incompatible checkpoint, or every one damaged, when resuming.
+      CheckpointError: on an incompatible checkpoint, or every one damaged, when resuming;
+        an ``init_policy`` that is missing or has another architecture.
       ConfigError: a directory that holds a run (fresh), or is being trained; a
         device count that is not available or does not divide ``num_envs``.
     """
     if max_iterations is not None and max_iterations < 1:
         raise ConfigError(f"max_iterations must be >= 1, got {max_iterations}")
+    if config.init_policy is not None:
+        selection.initial_policy_params(config)  # a missing or mismatched policy: before any work
     parallel = DataParallel.create(devices, config)
     writer = parallel is None or parallel.writer
     run = RunDirectory(Path(run_dir))

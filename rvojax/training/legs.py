@@ -288,10 +288,7 @@ def describe_leg(config: TrainConfig, leg: Leg, learner: int) -> str:
         if (leg.start, end) == (0, stage.iterations)
         else f"iterations {leg.start + 1}-{end} of {stage.iterations}"
     )
-    return (
-        f"stage {leg.stage + 1}/{len(config.stages)}: circle x{stage.num_robots} "
-        f"(random fraction {stage.random_fraction}), {span}{who}"
-    )
+    return f"stage {leg.stage + 1}/{len(config.stages)}: {stage.describe()}, {span}{who}"
 
 
 def run_leg(session: Session, leg_index: int, runner: Runner, first: int) -> Runner:

@@ -25,6 +25,7 @@ import numpy as np
 
 from rvojax.config import Leg, TrainConfig
 from rvojax.networks import init_params
+from rvojax.policy import check_params_match, read_policy
 from rvojax.ppo import TrainState, init_train_state
 from rvojax.training.checkpoints import (
     checkpoint_steps,
@@ -46,9 +47,23 @@ def learner_key(config: TrainConfig, candidate: int) -> Array:
 
 
 def fresh_train_state(config: TrainConfig, key: Array) -> TrainState:
-    """A learner's initial state, drawn from its root key as a single run draws its own."""
+    """A learner's initial state, drawn from its root key as a single run draws its own
+    (or, with ``config.init_policy``, that policy's parameters)."""
+    if config.init_policy is not None:
+        return init_train_state(config.ppo, initial_policy_params(config))
     init_key = jax.random.fold_in(key, 10**6)
     return init_train_state(config.ppo, init_params(config.network, init_key, config.kappa))
+
+
+def initial_policy_params(config: TrainConfig) -> Any:
+    """The parameters of ``config.init_policy``, checked against ``config.network``.
+
+    Raises:
+      CheckpointError: no policy there, an unreadable one, or another architecture.
+    """
+    params, _, _ = read_policy(config.init_policy)
+    check_params_match(params, config, f"init_policy {config.init_policy!r}")
+    return params
 
 
 def chosen_candidate(scores: list[float]) -> int:

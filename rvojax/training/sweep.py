@@ -342,7 +342,7 @@ def _walk_stages(sweep: _Sweep, runners: Runner | None, carried: Runner | None) 
         spec = config.stages[stage]
         sweep.console.log(
             f"stage {stage + 1}/{len(config.stages)}: {len(points)} learners, "
-            f"circle x{spec.num_robots} (random fraction {spec.random_fraction}), "
+            f"{spec.describe()}, "
             f"iterations {progress.stage_iteration + 1}-{spec.iterations}"
         )
         while progress.stage_iteration < spec.iterations:
@@ -376,11 +376,14 @@ def train_sweep(
     Raises:
       TrainingDiverged: NaN/Inf in a learner (the last checkpoint is kept).
       RunWriteError: the directory refused a write.
-      CheckpointError: resuming a damaged or different sweep.
+      CheckpointError: resuming a damaged or different sweep; a missing or mismatched
+        ``init_policy``.
       ConfigError: a fresh sweep into a directory that holds a run.
     """
     if max_iterations is not None and max_iterations < 1:
         raise ConfigError(f"max_iterations must be >= 1, got {max_iterations}")
+    if config.init_policy is not None:
+        selection.initial_policy_params(config)  # a missing or mismatched policy: before any work
     run = RunDirectory(Path(run_dir))
     if not resume:
         run.create()

@@ -73,6 +73,19 @@ def test_episode_keys_are_per_setting_and_keep_the_first_episodes():
     assert not np.array_equal(data(0, "custom", 10, 5), five)
 
 
+def test_protocol_corridor_and_obstacles():
+    """The corridor is randomised (its episodes differ); the obstacle scene is the random
+    scenario with static discs, in the 9 m square under the authors' conditions."""
+    corridor = build_scenario("corridor", 8)
+    assert corridor.num_segments == 2
+    assert corridor.position_jitter == 0.15 and corridor.shuffle_goals
+    starts = np.asarray(jax.vmap(corridor)(episode_keys(0, "corridor", 8, 4)).start)
+    assert not np.allclose(starts[0], starts[1])
+    obstacles = build_scenario("obstacles", 10)
+    assert obstacles.num_discs == 8 and obstacles.size == 10.0
+    assert build_scenario("obstacles", 10, "authors").size == 9.0
+
+
 def test_build_scenario_names_the_problem():
     assert build_scenario("corridor", 8).num_segments == 2
     with pytest.raises(EvaluationError, match="unknown scenario 'maze'"):

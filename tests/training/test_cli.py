@@ -100,6 +100,9 @@ BAD_INPUTS = [
     (["--resume", "{d}/config-only", "--rollout-steps", "8"], "drop --rollout-steps"),
     (["--resume", "{d}/config-only", "--max-minutes", "nan"], "TrainConfig.max_minutes"),
     (["--resume", "{d}/config-only", "--extend-iterations", "0"], "must be a positive integer"),
+    (["--init-policy", "{d}/missing"], "no policy found at"),
+    (["--init-policy", "default"], "parameters do not match the network config"),
+    (["--resume", "{d}/config-only", "--init-policy", "default"], "drop --init-policy"),
     (["--extend-iterations", "5"], "use it with --resume DIR"),
     (["--resume"], "argument --resume: expected one argument"),
 ]
@@ -139,6 +142,7 @@ EXPECTED_FLAGS = {
     "--max-minutes",
     "--num-envs",
     "--rollout-steps",
+    "--init-policy",
     "--set",
     "--extend-iterations",
     "--max-iterations",
@@ -169,7 +173,16 @@ def test_help_documents_every_flag(capsys):
         assert action.help and len(action.help) > 10, action.option_strings
     for flag in EXPECTED_FLAGS:
         assert flag in text, flag
-    for word in ("default", "gpu", "paper", "smoke", "FIELD=VALUE", "ppo.actor_lr", "--resume"):
+    for word in (
+        "default",
+        "gpu",
+        "paper",
+        "scenes",
+        "smoke",
+        "FIELD=VALUE",
+        "ppo.actor_lr",
+        "--resume",
+    ):
         assert word in text
 
 

@@ -371,7 +371,7 @@ def test_resume_within_selection_is_bit_exact(selected, runs, monkeypatch, h):
     assert result.completed and result.iterations == 8
     # Finished legs are not rerun: only the chosen candidate's stage 2 is announced.
     assert [m for m in messages if m.startswith("stage")] == [
-        "stage 2/2: circle x3 (random fraction 0.0), 2 iterations, candidate 2/3 (seed 1)"
+        "stage 2/2: circle x3, 2 iterations, candidate 2/3 (seed 1)"
     ]
     h.assert_same_run(run, selected[0])
 

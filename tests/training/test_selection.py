@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from rvojax.config import Leg, SelectionConfig, smoke_config
+from rvojax.policy import CheckpointError, read_policy
 from rvojax.training import selection
 from rvojax.validation import ConfigError
 
@@ -31,6 +32,29 @@ def test_candidate_c_is_the_run_of_seed_plus_c():
     )
     for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(single), strict=True):
         assert np.asarray(a).tobytes() == np.asarray(b).tobytes()  # the same program twice
+
+
+def test_init_policy_starts_every_learner_from_its_parameters():
+    shipped, shipped_config, _ = read_policy("default")
+    config = smoke_config(network=shipped_config.network, init_policy="default")
+    for candidate in (0, 1):
+        state = selection.fresh_train_state(config, selection.learner_key(config, candidate))
+        assert int(state.iteration) == 0
+        for a, b, c in zip(
+            jax.tree.leaves(state.params),
+            jax.tree.leaves(state.ema_params),
+            jax.tree.leaves(shipped),
+            strict=True,
+        ):
+            assert np.array_equal(a, c) and np.array_equal(b, c)
+    # Fresh optimiser states: Adam's moments start at zero.
+    moments = [leaf for leaf in jax.tree.leaves(state.opt_states) if np.ndim(leaf) > 0]
+    assert moments and all(not np.any(np.asarray(m)) for m in moments)
+
+
+def test_init_policy_of_another_architecture_is_refused():
+    with pytest.raises(CheckpointError, match=r"init_policy 'default'.*do not match"):
+        selection.initial_policy_params(smoke_config(init_policy="default"))
 
 
 def test_legs_that_keep_and_hand_over():
