@@ -135,49 +135,47 @@ class StageConfig:
         """The simulator parameters of this stage: its own, else ``base``."""
         return base if self.env is None else self.env
 
-    def scenario(self) -> Scenario:
-        """The stage's episode generator: the circle, or a mixture with the random,
-        corridor and obstacle scenes by their fractions."""
+    def shares(self) -> tuple[tuple[str, float], ...]:
+        """``(scene, probability)`` of every scene with a positive share, the circle
+        first (it gets what the other fractions leave)."""
         others = self.random_fraction + self.corridor_fraction + self.obstacle_fraction
-        random = RandomScenario(self.num_robots, self.random_size)
-        members = [
-            (self._circle(), max(1.0 - others, 0.0)),
-            (self._pooled(random), self.random_fraction),
-            (
-                CorridorScenario(
-                    self.num_robots, min_robots=self.min_robots, **RANDOMISED_CORRIDOR
-                ),
-                self.corridor_fraction,
-            ),
-            (
-                self._pooled(dataclasses.replace(random, discs=OBSTACLE_DISCS)),
-                self.obstacle_fraction,
-            ),
-        ]
-        members = [(s, p) for s, p in members if p > 0.0]
-        if len(members) == 1:
-            return members[0][0]
-        scenarios, weights = zip(*members, strict=True)
-        return MixtureScenario(tuple(scenarios), tuple(weights))
-
-    def describe(self) -> str:
-        """``circle x10``, or the robot range and scene mixture, e.g. ``x10-20: circle
-        0.7, random 0.3``."""
-        robots = (
-            f"x{self.num_robots}"
-            if self.min_robots is None
-            else (f"x{self.min_robots}-{self.num_robots}")
-        )
-        others = self.random_fraction + self.corridor_fraction + self.obstacle_fraction
-        if others == 0.0:
-            return f"circle {robots}"
         shares = (
             ("circle", max(1.0 - others, 0.0)),
             ("random", self.random_fraction),
             ("corridor", self.corridor_fraction),
             ("obstacles", self.obstacle_fraction),
         )
-        return f"{robots}: " + ", ".join(f"{name} {p:g}" for name, p in shares if p > 0.0)
+        return tuple((name, p) for name, p in shares if p > 0.0)
+
+    def scenario(self) -> Scenario:
+        """The stage's episode generator: the circle, or a mixture with the random,
+        corridor and obstacle scenes by their fractions."""
+        random = RandomScenario(self.num_robots, self.random_size)
+        scenes = {
+            "circle": self._circle,
+            "random": lambda: self._pooled(random),
+            "corridor": lambda: CorridorScenario(
+                self.num_robots, min_robots=self.min_robots, **RANDOMISED_CORRIDOR
+            ),
+            "obstacles": lambda: self._pooled(dataclasses.replace(random, discs=OBSTACLE_DISCS)),
+        }
+        shares = self.shares()
+        if len(shares) == 1:
+            return scenes[shares[0][0]]()
+        return MixtureScenario(
+            tuple(scenes[name]() for name, _ in shares), tuple(p for _, p in shares)
+        )
+
+    def describe(self) -> str:
+        """``circle x10``, or the robot range and scene mixture, e.g. ``x10-20: circle
+        0.7, random 0.3``."""
+        robots = f"x{self.num_robots}"
+        if self.min_robots is not None:
+            robots = f"x{self.min_robots}-{self.num_robots}"
+        shares = self.shares()
+        if shares == (("circle", 1.0),):
+            return f"circle {robots}"
+        return f"{robots}: " + ", ".join(f"{name} {p:g}" for name, p in shares)
 
     def _circle(self) -> CircleScenario:
         return CircleScenario(
@@ -540,7 +538,8 @@ def gpu_config(**overrides: Any) -> TrainConfig:
         total_iterations=sum(stage.iterations for stage in stages),
         ema_decay=0.9,
         # Optimistic resets: 64 shared reset draws per step instead of one per
-        # environment; a few of 512-1,024 episodes end in a step (BENCHMARKS.md section 1).
+        # environment; about 6-14 of 1,024 episodes end in a step, more in time-limit
+        # waves (BENCHMARKS.md section 1 counts the shared ones).
         resets_per_step=64,
     )
     values: dict[str, Any] = dict(

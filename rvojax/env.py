@@ -259,6 +259,17 @@ class EnvState:
         when ``params.remove_collided``."""
         return self.active & ~(self.collided & params.remove_collided)
 
+    def static_obstacles(self) -> dict[str, np.ndarray]:
+        """The unmasked obstacles of one environment as NumPy arrays, for figures:
+        ``segments (S', 2, 2)`` and ``discs (M', 3)`` ``[x, y, radius]`` (m)."""
+        discs = np.concatenate(
+            [np.asarray(self.disc_position), np.asarray(self.disc_radius)[:, None]], axis=1
+        )
+        return {
+            "segments": np.asarray(self.segment)[np.asarray(self.segment_mask, bool)],
+            "discs": discs[np.asarray(self.disc_mask, bool)],
+        }
+
     @property
     def moving(self) -> Array:
         """``(N,)`` active robots still navigating: the agents that act next step."""
@@ -581,8 +592,9 @@ class NavigationEnv:
         order, takes draw ``k mod R``). While at most R episodes end in one step, every
         new episode is an independent draw, exactly as with ``resets = 0`` (not the same
         draws: the keys differ); beyond that, episodes that end in the same step share a
-        layout and initial headings. Episodes of ~100 steps end at about B / 100 per step,
-        so ``R = B / 16`` almost never shares and drops most of the reset's cost.
+        layout and initial headings. Episodes that started together reach the time limit
+        together, so such waves do happen (BENCHMARKS.md section 1 counts them): R trades
+        variety for the reset's cost.
 
         Args:
           key: one PRNG key for the whole batch.

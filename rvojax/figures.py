@@ -140,15 +140,6 @@ def _candidate_shape(state: EnvState, c: int) -> tuple[np.ndarray, float]:
     return np.asarray(state.segment[c - n - m]).mean(0), 0.0
 
 
-def _obstacles(state: EnvState) -> dict[str, np.ndarray]:
-    segment_mask = np.asarray(state.segment_mask, bool)
-    disc_mask = np.asarray(state.disc_mask, bool)
-    discs = np.concatenate(
-        [np.asarray(state.disc_position), np.asarray(state.disc_radius)[:, None]], axis=1
-    )
-    return {"segments": np.asarray(state.segment)[segment_mask], "discs": discs[disc_mask]}
-
-
 @functools.partial(jax.jit, static_argnames="kappa", compiler_options=_COMPILE_ONCE)
 def _observe(
     scene: Scene, params: EnvParams, kappa: int
@@ -219,7 +210,7 @@ def cone_data(state: EnvState, params: EnvParams, ego: int = 0, kappa: int = 5) 
         "present": np.asarray(scene.present),
         "robot_velocity": np.asarray(state.velocity),
         "goal": np.asarray(state.goal[ego]),
-        **_obstacles(state),
+        **state.static_obstacles(),
         "ego_radius": float(proprio[5]),
         "sensing_range": float(params.sensing_range),
         "max_speed": float(params.max_speed),
@@ -368,7 +359,7 @@ def record_episode(
         "goal": np.asarray(first.goal),
         "radius": np.asarray(first.radius),
         "active": np.asarray(first.active),
-        **_obstacles(first),
+        **first.static_obstacles(),
         "arrived": np.asarray(stats.arrived[0]),
         "collided": np.asarray(stats.collided[0]),
         "arrival_step": np.asarray(stats.arrival_step[0]),

@@ -387,11 +387,7 @@ def plot_trajectories(
         track = positions[:end, i]
         points.append(track)
         _draw_robot(ax, track, goal[i], radius[i], c, bool(collided[i]), marker_every)
-    if segments is not None and len(segments):
-        for a, b in np.asarray(segments, np.float64):
-            ax.plot([a[0], b[0]], [a[1], b[1]], color="0.1", linewidth=4, zorder=1)
-            points.append(np.stack([a, b]))
-    points += _draw_static_discs(ax, discs)
+    points += _draw_obstacles(ax, segments, discs)
     allp = np.concatenate(points)
     lo, hi = allp.min(0) - 0.8, allp.max(0) + 0.8
     ax.set_xlim(lo[0], hi[0])
@@ -410,16 +406,21 @@ def plot_trajectories(
     return ax
 
 
-def _draw_static_discs(ax: Axes, discs: np.ndarray | None) -> list[np.ndarray]:
-    """Grey hatched static discs ``(M, 3)`` ``[x, y, r]``; their bounding boxes, to keep
-    in view."""
-    boxes = []
-    for x, y, r in np.asarray(np.zeros((0, 3)) if discs is None else discs, np.float64).reshape(
-        -1, 3
-    ):
-        ax.add_patch(Circle((x, y), r, facecolor="0.55", edgecolor="0.1", hatch="//", zorder=1))
-        boxes.append(np.array([[x - r, y - r], [x + r, y + r]]))
-    return boxes
+def _draw_obstacles(
+    ax: Axes, segments: Any = None, discs: Any = None, zorder: int = 1
+) -> list[np.ndarray]:
+    """Walls ``(S, 2, 2)`` as thick black lines and static discs ``(M, 3)`` ``[x, y, r]``
+    as grey hatched discs (None: none); returns the points to keep in view."""
+    points = []
+    for a, b in np.asarray([] if segments is None else segments, np.float64).reshape(-1, 2, 2):
+        ax.plot([a[0], b[0]], [a[1], b[1]], color="0.1", linewidth=4, zorder=zorder)
+        points.append(np.stack([a, b]))
+    for x, y, r in np.asarray([] if discs is None else discs, np.float64).reshape(-1, 3):
+        ax.add_patch(
+            Circle((x, y), r, facecolor="0.55", edgecolor="0.1", hatch="//", zorder=zorder)
+        )
+        points.append(np.array([[x - r, y - r], [x + r, y + r]]))
+    return points
 
 
 def trajectory_title(scenario: str, trajectory: Mapping[str, Any]) -> str:
@@ -694,18 +695,6 @@ def _square_view(ax: Axes, points: list[np.ndarray], pad: float) -> None:
     ax.set_aspect("equal")
 
 
-def _world_obstacles(ax: Axes, data: Mapping[str, Any]) -> list[np.ndarray]:
-    """Walls and static discs of a cone scene; returns points to keep in view."""
-    points = []
-    for a, b in np.asarray(data["segments"], np.float64).reshape(-1, 2, 2):
-        ax.plot([a[0], b[0]], [a[1], b[1]], color="0.1", linewidth=4, zorder=2)
-        points.append(np.stack([a, b]))
-    for x, y, r in np.asarray(data["discs"], np.float64).reshape(-1, 3):
-        ax.add_patch(Circle((x, y), r, facecolor="0.55", edgecolor="0.1", hatch="//", zorder=2))
-        points.append(np.array([[x - r, y - r], [x + r, y + r]]))
-    return points
-
-
 def _world_neighbour(
     ax: Axes, data: Mapping[str, Any], k: int, color: Any, ego_p: np.ndarray
 ) -> list[np.ndarray]:
@@ -758,7 +747,7 @@ def _draw_cone_world(ax: Axes, data: Mapping[str, Any], colors: np.ndarray) -> N
     ego = int(data["ego"])
     ego_p = np.asarray(data["position"], np.float64)[ego]
     points = [ego_p[None] - 1.0, ego_p[None] + 1.0]
-    points += _world_obstacles(ax, data)
+    points += _draw_obstacles(ax, data["segments"], data["discs"], zorder=2)
     _world_robots(ax, data, colors)
     ax.add_patch(
         Circle(
@@ -1170,11 +1159,7 @@ class _EpisodeDrawing:
                 zorder=2,
             )
         points = [goal, self.positions.reshape(-1, 2)]
-        segments = np.asarray(trajectory.get("segments", np.zeros((0, 2, 2))), np.float64)
-        for a, b in segments.reshape(-1, 2, 2):
-            ax.plot([a[0], b[0]], [a[1], b[1]], color="0.1", linewidth=4, zorder=1)
-            points.append(np.stack([a, b]))
-        points += _draw_static_discs(ax, trajectory.get("discs"))
+        points += _draw_obstacles(ax, trajectory.get("segments"), trajectory.get("discs"))
         allp = np.concatenate(points)
         lo, hi = allp.min(0) - 0.8, allp.max(0) + 0.8
         ax.set_xlim(lo[0], hi[0])

@@ -116,21 +116,12 @@ def _trajectory(state: EnvState, positions: Array, stats: EpisodeStats) -> dict[
         goal=np.asarray(first.goal),
         radius=np.asarray(first.radius),
         active=np.asarray(first.active),
-        segments=np.asarray(first.segment)[np.asarray(first.segment_mask)],
-        discs=_static_discs(first),
+        **first.static_obstacles(),
         arrived=np.asarray(stats.arrived[0]),
         collided=np.asarray(stats.collided[0]),
         arrival_step=np.asarray(stats.arrival_step[0]),
         success=np.asarray(stats.success[0]),
         length=np.asarray(length),
-    )
-
-
-def _static_discs(state: EnvState) -> np.ndarray:
-    """``(M, 3)`` ``[x, y, radius]`` of the unmasked static discs of one environment."""
-    mask = np.asarray(state.disc_mask)
-    return np.concatenate(
-        [np.asarray(state.disc_position)[mask], np.asarray(state.disc_radius)[mask, None]], -1
     )
 
 
