@@ -75,6 +75,12 @@ class StageConfig:
         episode) instead of running its rejection sampler at every step: the
         auto-reset then costs a gather (BENCHMARKS.md section 1); likewise for the
         obstacle scene. 0: the exact samplers.
+      authors_envs: this many of the stage's environments (the last ones) simulate
+        under the authors'-simulator rules with the test scripts' action scale
+        (:meth:`~rvojax.env.EnvParams.under_authors_rules`: one-sided turn clip,
+        rounding, ..., ``mu = 1.0``), the stage's margins and rewards unchanged, so the
+        policy also learns the dynamics the paper's numbers were measured in. It is
+        still evaluated and shipped with its own ``mu``. 0: all physical.
     """
 
     num_robots: int = 10
@@ -91,6 +97,7 @@ class StageConfig:
     lr_scale: float = 1.0
     env: EnvParams | None = None
     layout_pool: int = 0
+    authors_envs: int = 0
 
     def __post_init__(self) -> None:
         o = "StageConfig"
@@ -116,6 +123,7 @@ class StageConfig:
         check_range(o, "position_jitter", self.position_jitter, 0.0, MAX_EXTENT)
         check_range(o, "random_size", self.random_size, 0.0, MAX_EXTENT, low_open=True)
         check_range(o, "layout_pool", self.layout_pool, 0, MAX_POOL_SIZE, integer=True)
+        check_range(o, "authors_envs", self.authors_envs, 0, 10**6, integer=True)
         if self.env is not None and not isinstance(self.env, EnvParams):
             raise ConfigError(f"{o}.env must be EnvParams or None, got {type(self.env).__name__}")
         # Building the scenario validates its geometry at construction time.
@@ -168,14 +176,18 @@ class StageConfig:
 
     def describe(self) -> str:
         """``circle x10``, or the robot range and scene mixture, e.g. ``x10-20: circle
-        0.7, random 0.3``."""
+        0.7, random 0.3``, and the environments under the authors' rules if any."""
         robots = f"x{self.num_robots}"
         if self.min_robots is not None:
             robots = f"x{self.min_robots}-{self.num_robots}"
         shares = self.shares()
         if shares == (("circle", 1.0),):
-            return f"circle {robots}"
-        return f"{robots}: " + ", ".join(f"{name} {p:g}" for name, p in shares)
+            text = f"circle {robots}"
+        else:
+            text = f"{robots}: " + ", ".join(f"{name} {p:g}" for name, p in shares)
+        if self.authors_envs:
+            text += f"; {self.authors_envs} envs under the authors' rules"
+        return text
 
     def _circle(self) -> CircleScenario:
         return CircleScenario(
@@ -330,12 +342,7 @@ class TrainConfig:
                 f"{self.init_policy!r}"
             )
         for index, stage in enumerate(self.stages):
-            if stage.env is not None and stage.env.action_scale != self.env.action_scale:
-                raise ConfigError(
-                    f"TrainConfig.stages[{index}].env.action_scale must equal "
-                    f"TrainConfig.env.action_scale ({self.env.action_scale}), got "
-                    f"{stage.env.action_scale}: the policy is evaluated with one mu"
-                )
+            self._check_stage(index, stage)
 
         if self.selection.candidates > 1:
             if self.selection.stages >= len(self.stages):
@@ -363,6 +370,27 @@ class TrainConfig:
                     f"TrainConfig.seed + selection.candidates - 1 must be <= {2**32 - 1} "
                     f"(candidate c runs seed seed + c), got {last_seed}"
                 )
+
+    def _check_stage(self, index: int, stage: StageConfig) -> None:
+        """The checks of a stage that need the run's other settings."""
+        if stage.env is not None and stage.env.action_scale != self.env.action_scale:
+            raise ConfigError(
+                f"TrainConfig.stages[{index}].env.action_scale must equal "
+                f"TrainConfig.env.action_scale ({self.env.action_scale}), got "
+                f"{stage.env.action_scale}: the policy is evaluated with one mu"
+            )
+        num_envs = stage.ppo(self.ppo).num_envs
+        if stage.authors_envs > num_envs:
+            raise ConfigError(
+                f"TrainConfig.stages[{index}].authors_envs must be at most the stage's "
+                f"{num_envs} environments, got {stage.authors_envs}"
+            )
+        if stage.authors_envs and self.ppo.resets_per_step:
+            raise ConfigError(
+                f"TrainConfig.stages[{index}].authors_envs needs ppo.resets_per_step = 0 "
+                f"(shared resets have no single environment's rules), got "
+                f"{self.ppo.resets_per_step}"
+            )
 
     @property
     def legs(self) -> tuple[Leg, ...]:
@@ -558,7 +586,8 @@ def scenes_config(**overrides: Any) -> TrainConfig:
     """Fine-tune the shipped ``default`` policy on mixed scenes: 400 iterations of the
     default's stage 3 (10-20 robots, its simulator settings and 16 environments) with
     30 % of the episodes from the random scenario, 15 % from the randomised corridor,
-    15 % from the obstacle scene and the rest from the circle, at a tenth of the
+    15 % from the obstacle scene and the rest from the circle, 4 of the 16 environments
+    under the authors'-simulator rules and their ``mu = 1.0``, at a tenth of the
     learning rate (annealed over the 400 iterations), validated on random episodes
     every 100 iterations. No candidate selection: there is one starting point.
     """
@@ -571,6 +600,10 @@ def scenes_config(**overrides: Any) -> TrainConfig:
         corridor_fraction=0.15,
         obstacle_fraction=0.15,
         layout_pool=4096,
+        # A quarter of the environments under the authors' rules and mu = 1.0: without
+        # them the fine-tune loses the authors'-conditions circle (20 robots 0.86 ->
+        # 0.52) to the one-sided turn clip at mu = 1.0 (docs/experiments.md).
+        authors_envs=4,
     )
     values: dict[str, Any] = dict(
         name="scenes",

@@ -27,6 +27,7 @@ bonus (see :meth:`NavigationEnv.step_env`).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -64,6 +65,8 @@ AUTHORS_RULES = (
     "zero_velocity_static",
     "empty_neighbour_token",
 )
+# The test scripts' action scale (``policy_test.py``: ``acceler_vel=1.0``).
+AUTHORS_ACTION_SCALE = 1.0
 
 
 @struct.dataclass
@@ -205,9 +208,17 @@ class EnvParams:
         a policy trained with 0.5). Use it to compare with the paper; the physical
         :meth:`evaluation` stays the default everywhere else."""
         values: dict[str, Any] = {name: True for name in AUTHORS_RULES}
-        values["action_scale"] = 1.0
+        values["action_scale"] = AUTHORS_ACTION_SCALE
         values.update(overrides)
         return cls.evaluation(**values)
+
+    def under_authors_rules(self) -> EnvParams:
+        """These parameters with every authors'-simulator rule on and the test scripts'
+        action scale (what :meth:`authors` adds to :meth:`evaluation`); margins, goal
+        tolerance, step limit and reward stay this object's, e.g. a training setting."""
+        return self.replace(
+            **{name: True for name in AUTHORS_RULES}, action_scale=AUTHORS_ACTION_SCALE
+        )
 
     def replace(self, **changes: Any) -> EnvParams:  # typed wrapper of flax's replace
         return dataclasses.replace(self, **changes)
@@ -599,7 +610,9 @@ class NavigationEnv:
         Args:
           key: one PRNG key for the whole batch.
           state, action: with a leading ``B`` axis (:meth:`step`'s shapes otherwise).
-          params: :class:`EnvParams`, shared by every environment.
+          params: :class:`EnvParams` shared by every environment, or per-environment
+            ones (:func:`stack_params`: a leaf with a leading ``B`` axis holds each
+            environment's value), which need ``resets = 0``.
           resets: reset draws per step (0: one per environment).
 
         Returns:
@@ -608,7 +621,12 @@ class NavigationEnv:
         batch = state.step.shape[0]
         if resets <= 0:
             keys = jax.random.split(key, batch)
-            return jax.vmap(self.step, in_axes=(0, 0, 0, None))(keys, state, action, params)
+            return vmap_envs(self.step, params)(keys, state, action)
+        if per_environment(params):
+            raise ConfigError(
+                "NavigationEnv.step_batch: per-environment params need resets = 0 (a shared "
+                f"reset draw has no single environment's params), got resets = {resets}"
+            )
         k_step, k_reset = jax.random.split(key)
         obs, new_state, reward, terminated, truncated, info = jax.vmap(
             self.step_env, in_axes=(0, 0, 0, None)
@@ -628,3 +646,67 @@ class NavigationEnv:
         next_obs = jax.tree.map(pick, reset_obs, obs)
         info = {**info, "final_observation": obs}
         return next_obs, next_state, reward, terminated, truncated, info
+
+
+def per_environment(params: EnvParams) -> bool:
+    """Whether ``params`` holds per-environment values (:func:`stack_params`)."""
+    return any(np.ndim(leaf) > 0 for leaf in jax.tree.leaves(params))
+
+
+def vmap_envs(fn: Callable[..., Any], params: EnvParams) -> Callable[..., Any]:
+    """``fn(*args, params)`` ``vmap``-ed over the leading environment axis of its
+    positional ``args`` and of ``params``' per-environment leaves (:func:`stack_params`).
+    Shared leaves pass through unchanged, so a Python-bool rule stays a trace-time
+    constant: for ordinary ``params`` this is ``jax.vmap(fn, in_axes=(0, ..., None))``."""
+    leaves, treedef = jax.tree.flatten(params)
+    axes = [0 if np.ndim(leaf) > 0 else None for leaf in leaves]
+
+    def call(*args: Any) -> Any:
+        def one(*inputs: Any) -> Any:
+            return fn(*inputs[:-1], jax.tree.unflatten(treedef, inputs[-1]))
+
+        return jax.vmap(one, in_axes=(0,) * len(args) + (axes,))(*args, leaves)
+
+    return call
+
+
+def stack_params(params: list[EnvParams] | tuple[EnvParams, ...]) -> EnvParams:
+    """One :class:`EnvParams` for a batch of environments, environment ``b`` simulated
+    with ``params[b]``: each field on which they differ becomes a ``(B,)`` array (float32,
+    int32 or bool), every other field keeps the shared value, so a batch of equal
+    parameters is ``params[0]`` again and compiles exactly as before. For
+    :meth:`NavigationEnv.step_batch` (with ``resets = 0``) and :func:`vmap_envs` (e.g.
+    ``vmap_envs(env.reset, params)(keys)``).
+
+    Raises:
+      ConfigError: ``params`` is empty or holds something other than scalar parameters.
+    """
+    params = tuple(params)
+    if not params or not all(isinstance(p, EnvParams) for p in params):
+        raise ConfigError("stack_params needs a non-empty sequence of EnvParams")
+
+    def leaf(*values: Any) -> Any:
+        if any(np.ndim(v) for v in values):
+            raise ConfigError("stack_params: the EnvParams must hold scalars, not arrays")
+        if all(v == values[0] for v in values):
+            return values[0]
+        if all(isinstance(v, (bool, np.bool_)) for v in values):
+            return np.asarray(values, np.bool_)
+        if all(isinstance(v, (int, np.integer)) for v in values):
+            return np.asarray(values, np.int32)
+        return np.asarray(values, np.float32)
+
+    return jax.tree.map(leaf, *params)
+
+
+def conditions_batch(params: EnvParams, num_envs: int, authors_envs: int) -> EnvParams:
+    """Per-environment parameters of ``num_envs`` environments: ``params`` for the first
+    ``num_envs - authors_envs`` and :meth:`EnvParams.under_authors_rules` of it for the
+    last ``authors_envs`` (:func:`stack_params`; ``params`` itself when 0), so one batch
+    trains under both the physical and the authors'-simulator dynamics."""
+    check_range("conditions_batch", "num_envs", num_envs, 1, 10**7, integer=True)
+    check_range("conditions_batch", "authors_envs", authors_envs, 0, num_envs, integer=True)
+    if authors_envs == 0:
+        return params
+    authors = params.under_authors_rules()
+    return stack_params([params] * (num_envs - authors_envs) + [authors] * authors_envs)

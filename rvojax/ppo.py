@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from rvojax.env import EnvParams, EnvState, NavigationEnv
+from rvojax.env import EnvParams, EnvState, NavigationEnv, vmap_envs
 from rvojax.networks import (
     ActorCritic,
     NetworkConfig,
@@ -847,9 +847,7 @@ def init_runner(
 ) -> Runner:
     """Fresh environments (``config.num_envs`` of them) around an existing learner."""
     k_reset, key = jax.random.split(key)
-    obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(
-        jax.random.split(k_reset, config.num_envs), env_params
-    )
+    obs, env_state = vmap_envs(env.reset, env_params)(jax.random.split(k_reset, config.num_envs))
     return Runner(train_state, env_state, obs, key, jnp.asarray(env_steps, jnp.int32))
 
 

@@ -8,6 +8,7 @@ import math
 import types
 import typing
 
+import numpy as np
 import pytest
 
 from rvojax import (
@@ -85,6 +86,8 @@ def test_scenes_preset_fine_tunes_the_shipped_policy_on_mixed_scenes():
     assert 0 < others < 1 and stage.layout_pool > 0 and stage.lr_scale < stage3.lr_scale
     assert scenes.ppo.total_iterations == stage.iterations == scenes.total_iterations
     assert scenes.validation.scenario == "random" and scenes.selection.candidates == 1
+    # A quarter of its environments train under the authors' rules.
+    assert 4 * stage.authors_envs == stage.num_envs
     # The policy it starts from fits its network (raises otherwise).
     assert (scenes.network, scenes.kappa) == (base.network, base.kappa)
     selection.initial_policy_params(scenes)
@@ -198,6 +201,26 @@ def test_stage_scene_mixture():
     assert [type(s) for s in pair.scenarios] == [CircleScenario, RandomScenario]
     assert pair.scenarios[1].num_discs == OBSTACLE_DISCS
     assert StageConfig(num_robots=10).describe() == "circle x10"
+
+
+def test_stage_authors_envs():
+    """Some of a stage's environments under the authors' rules: checked against the
+    stage's environment count (and shared resets, which have no single environment's
+    rules), named in the stage's log line, built per environment by the trainer."""
+    stage = StageConfig(num_robots=10, num_envs=8, authors_envs=2)
+    assert stage.describe() == "circle x10; 2 envs under the authors' rules"
+    TrainConfig(stages=(stage,))
+    with pytest.raises(ConfigError, match=r"stages\[0\]\.authors_envs must be at most .* 8"):
+        TrainConfig(stages=(dataclasses.replace(stage, authors_envs=9),))
+    with pytest.raises(ConfigError, match="resets_per_step = 0"):
+        TrainConfig(stages=(stage,), ppo=PPOConfig(resets_per_step=4))
+    with pytest.raises(ConfigError, match="authors_envs"):
+        StageConfig(authors_envs=-1)
+    from rvojax.training.legs import stage_program
+
+    params = stage_program(TrainConfig(stages=(stage,)), 0).env_params
+    np.testing.assert_array_equal(params.action_scale, [0.5] * 6 + [1.0] * 2)
+    np.testing.assert_array_equal(params.turn_clip_upper_only, [False] * 6 + [True] * 2)
 
 
 def test_stage_ppo_overrides():

@@ -24,7 +24,13 @@ from rvojax import (
     NavigationEnv,
     RandomScenario,
 )
-from rvojax.env import collision_flags
+from rvojax.env import (
+    collision_flags,
+    conditions_batch,
+    per_environment,
+    stack_params,
+    vmap_envs,
+)
 
 # These programs run for milliseconds: compile them without LLVM's optimisation passes
 # (the same XLA graph, about half the compile time).
@@ -432,6 +438,52 @@ def test_step_batch_shares_reset_draws(ended, resets):
     # Each new episode's observation is its own state's.
     observed = quick_jit(jax.vmap(_RING.observe, in_axes=(0, None)))(new_state, TRAIN)
     assert_trees_close(obs, observed)
+
+
+def test_step_batch_with_per_environment_params_is_each_environments_own_step():
+    """Environments 0-2 of a batch under ``conditions_batch(TRAIN, 6, 3)`` step as the
+    whole batch does under TRAIN, and environments 3-5 as under TRAIN with the authors'
+    rules (one-sided turn clip, rounding, ..., mu = 1.0): the same floats up to an ulp
+    of the traced rule selects. Both resets and steps, one of them ending the episode."""
+    state, action, _ = _ring_batch(6, 3)
+    key = jax.random.key(9)
+    mixed = conditions_batch(TRAIN, 6, 3)
+    assert per_environment(mixed) and not per_environment(TRAIN)
+    np.testing.assert_array_equal(mixed.action_scale, [0.5, 0.5, 0.5, 1.0, 1.0, 1.0])
+    got = _ring_step_batch(key, state, action, mixed, 0)
+    physical = _ring_step_batch(key, state, action, TRAIN, 0)
+    authors = _ring_step_batch(key, state, action, TRAIN.under_authors_rules(), 0)
+    first, last = (lambda x: x[:3]), (lambda x: x[3:])
+    assert_trees_close(jax.tree.map(first, got), jax.tree.map(first, physical))
+    assert_trees_close(jax.tree.map(last, got), jax.tree.map(last, authors))
+    # The two conditions really differ on these environments (mu alone doubles a step).
+    assert not np.allclose(last(physical[1].position), last(authors[1].position))
+    reset = quick_jit(lambda keys, p: vmap_envs(_RING.reset, p)(keys))
+    keys = jax.random.split(key, 6)
+    assert_trees_close(
+        jax.tree.map(last, reset(keys, mixed)),
+        jax.tree.map(last, reset(keys, TRAIN.under_authors_rules())),
+    )
+    with pytest.raises(ConfigError, match="resets = 0"):
+        _RING.step_batch(key, state, action, mixed, 2)
+
+
+def test_stack_params_keeps_shared_fields_as_they_are():
+    evaluation = EnvParams.evaluation()
+    assert stack_params([TRAIN, TRAIN]) == TRAIN
+    assert conditions_batch(TRAIN, 4, 0) is TRAIN
+    stacked = stack_params([TRAIN, evaluation, TRAIN])
+    # Only the differing fields become arrays, with the env axis and a JAX dtype.
+    np.testing.assert_allclose(stacked.goal_tolerance, [0.1, 0.2, 0.1])
+    assert stacked.goal_tolerance.dtype == np.float32 and stacked.max_steps.dtype == np.int32
+    np.testing.assert_array_equal(stacked.max_steps, [150, 300, 150])
+    assert stacked.dt == TRAIN.dt and stacked.round_controls is False
+    # under_authors_rules is what EnvParams.authors adds to the evaluation setting.
+    assert evaluation.under_authors_rules() == EnvParams.authors()
+    with pytest.raises(ConfigError, match="non-empty"):
+        stack_params([])
+    with pytest.raises(ConfigError, match="authors_envs"):
+        conditions_batch(TRAIN, 4, 5)
 
 
 def test_params_are_vmappable_leaves(scene):

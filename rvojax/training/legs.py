@@ -23,7 +23,7 @@ import numpy as np
 
 import rvojax.training.selection as selection
 from rvojax.config import Leg, TrainConfig
-from rvojax.env import EnvParams, NavigationEnv
+from rvojax.env import EnvParams, NavigationEnv, conditions_batch
 from rvojax.networks import NetworkConfig
 from rvojax.parallel import DataParallel, agree
 from rvojax.policy import save_policy
@@ -55,7 +55,9 @@ class StopRun(Exception):
 # ---------------------------------------------------------------- compiled programs
 
 
-@dataclasses.dataclass(frozen=True)
+# Compared and hashed by identity: _stage_program makes one per distinct stage, and its
+# env_params may hold per-environment arrays (StageConfig.authors_envs).
+@dataclasses.dataclass(frozen=True, eq=False)
 class StageProgram:
     """A curriculum stage's simulator, settings and jitted ``iterate(runner) ->
     (runner, metrics)``."""
@@ -76,14 +78,22 @@ def stage_program(config: TrainConfig, stage_index: int) -> StageProgram:
         stage.env_params(config.env),
         config.network,
         stage.ppo(config.ppo),
+        stage.authors_envs,
     )
 
 
 @functools.lru_cache(maxsize=16)
 def _stage_program(
-    scenario: Scenario, kappa: int, env_params: EnvParams, network: NetworkConfig, ppo: PPOConfig
+    scenario: Scenario,
+    kappa: int,
+    env_params: EnvParams,
+    network: NetworkConfig,
+    ppo: PPOConfig,
+    authors_envs: int,
 ) -> StageProgram:
     env = NavigationEnv(scenario, kappa)
+    # Built here, not passed in: per-environment arrays are not hashable cache keys.
+    env_params = conditions_batch(env_params, ppo.num_envs, authors_envs)
     return StageProgram(
         env, env_params, ppo, jax.jit(make_iteration(env, env_params, network, ppo))
     )

@@ -8,6 +8,7 @@ bit-exact, as for single runs.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -26,11 +27,11 @@ from rvojax.training.sweep import train_sweep
 # their single runs share one compiled program (they differ only in the seed).
 ITEMS = ["seeds=0:2", "lr_scale=2", "entropy_coef=0.01", "reward.collision_penalty=-5"]
 GRID = SweepGrid.parse(ITEMS)
-# Two identical stages (the smoke preset's second, whose 8-step episodes end inside every
-# rollout): the learners cross a stage boundary, fresh environments and all, while each
-# program compiles once.
+# Two stages like the smoke preset's second, whose 8-step episodes end inside every
+# rollout: the learners cross a stage boundary, fresh environments and all, into a stage
+# with one environment under the authors' rules (per-environment parameters).
 _STAGE = StageConfig(num_robots=3, iterations=2, env=EnvParams().replace(max_steps=8))
-CONFIG = smoke_config(stages=(_STAGE, _STAGE))
+CONFIG = smoke_config(stages=(_STAGE, dataclasses.replace(_STAGE, authors_envs=1)))
 ITERATIONS = sum(stage.iterations for stage in CONFIG.stages)
 
 
