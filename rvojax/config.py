@@ -111,7 +111,7 @@ class StageConfig:
         check_range(o, "random_fraction", self.random_fraction, 0.0, 1.0)
         check_range(o, "corridor_fraction", self.corridor_fraction, 0.0, 1.0)
         check_range(o, "obstacle_fraction", self.obstacle_fraction, 0.0, 1.0)
-        others = self.random_fraction + self.corridor_fraction + self.obstacle_fraction
+        others = self._scene_fraction
         if others > 1.0 + 1e-9:
             raise ConfigError(
                 f"{o}: random_fraction + corridor_fraction + obstacle_fraction = {others:g} "
@@ -143,12 +143,16 @@ class StageConfig:
         """The simulator parameters of this stage: its own, else ``base``."""
         return base if self.env is None else self.env
 
+    @property
+    def _scene_fraction(self) -> float:
+        """The probability of an episode from another scene than the circle."""
+        return self.random_fraction + self.corridor_fraction + self.obstacle_fraction
+
     def shares(self) -> tuple[tuple[str, float], ...]:
         """``(scene, probability)`` of every scene with a positive share, the circle
         first (it gets what the other fractions leave)."""
-        others = self.random_fraction + self.corridor_fraction + self.obstacle_fraction
         shares = (
-            ("circle", max(1.0 - others, 0.0)),
+            ("circle", max(1.0 - self._scene_fraction, 0.0)),
             ("random", self.random_fraction),
             ("corridor", self.corridor_fraction),
             ("obstacles", self.obstacle_fraction),

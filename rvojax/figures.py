@@ -42,7 +42,7 @@ from rvojax.observation import (
     neighbour_terms,
 )
 from rvojax.reward import rvo_reward
-from rvojax.rollout import reset_episodes, run_from_states
+from rvojax.rollout import reset_episodes, run_from_states, trajectory_record
 from rvojax.scenarios import LayoutScenario
 
 Array = jax.Array
@@ -352,22 +352,12 @@ def record_episode(
     # numpy leaves: picking a step (state_at) then costs no compiled indexing program.
     states = jax.tree.map(lambda x: np.asarray(x[: length + 1]), snapshots.state)
     collided = np.asarray(states.collided)
-    first = state_at(states, 0)
-    trajectory = {
-        "positions": np.asarray(positions[0, : length + 1]),
-        "heading": np.asarray(states.heading),
-        "goal": np.asarray(first.goal),
-        "radius": np.asarray(first.radius),
-        "active": np.asarray(first.active),
-        **first.static_obstacles(),
-        "arrived": np.asarray(stats.arrived[0]),
-        "collided": np.asarray(stats.collided[0]),
-        "arrival_step": np.asarray(stats.arrival_step[0]),
-        "collision_step": np.where(collided.any(0), np.argmax(collided, axis=0), 0),
-        "success": np.asarray(stats.success[0]),
-        "length": np.asarray(length),
-        "dt": float(params.dt),
-    }
+    trajectory = trajectory_record(state_at(states, 0), positions[0], stats)
+    trajectory.update(
+        heading=np.asarray(states.heading),
+        collision_step=np.where(collided.any(0), np.argmax(collided, axis=0), 0),
+        dt=float(params.dt),
+    )
     return trajectory, states
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from rvojax.controller import Controller
@@ -53,6 +54,35 @@ class EpisodeStats:
     arrived: Array
     collided: Array
     arrival_step: Array
+
+
+def trajectory_record(
+    first: EnvState, positions: Array, stats: EpisodeStats, episode: int = 0
+) -> dict[str, np.ndarray]:
+    """Episode ``episode``'s record for the plots (host NumPy arrays): ``positions (T +
+    1, N, 2)`` cut at its end, its layout (``goal``, ``radius``, ``active`` and the
+    unmasked ``segments`` and ``discs``: :meth:`EnvState.static_obstacles`) and its
+    outcome (``arrived``, ``collided``, ``arrival_step``, ``success``, ``length``).
+
+    Args:
+      first: that episode's initial state (one environment).
+      positions: ``(T + 1, N, 2)`` its recorded positions (m), row 0 the start.
+      stats: the batch's :class:`EpisodeStats` (leading episode axis).
+      episode: the episode's index in ``stats``.
+    """
+    length = int(stats.length[episode])
+    return dict(
+        positions=np.asarray(positions[: length + 1]),
+        goal=np.asarray(first.goal),
+        radius=np.asarray(first.radius),
+        active=np.asarray(first.active),
+        **first.static_obstacles(),
+        arrived=np.asarray(stats.arrived[episode]),
+        collided=np.asarray(stats.collided[episode]),
+        arrival_step=np.asarray(stats.arrival_step[episode]),
+        success=np.asarray(stats.success[episode]),
+        length=np.asarray(length),
+    )
 
 
 @struct.dataclass

@@ -42,7 +42,7 @@ from rvojax.evaluation.workers import (
     split_robots,
 )
 from rvojax.observation import Observation
-from rvojax.rollout import EpisodeStats, reset_episodes, run_from_states
+from rvojax.rollout import reset_episodes, run_from_states, trajectory_record
 from rvojax.scenarios import Scenario
 
 Array = jax.Array
@@ -106,25 +106,6 @@ def draw_episodes(
     return executable(keys)
 
 
-def _trajectory(state: EnvState, positions: Array, stats: EpisodeStats) -> dict[str, np.ndarray]:
-    """Episode 0's record for the plots: ``positions (T + 1, N, 2)`` up to its end, its
-    layout (goals, radii, active slots, unmasked walls and static discs) and outcome."""
-    first = _index(state, 0)
-    length = int(stats.length[0])
-    return dict(
-        positions=np.asarray(positions[: length + 1]),
-        goal=np.asarray(first.goal),
-        radius=np.asarray(first.radius),
-        active=np.asarray(first.active),
-        **first.static_obstacles(),
-        arrived=np.asarray(stats.arrived[0]),
-        collided=np.asarray(stats.collided[0]),
-        arrival_step=np.asarray(stats.arrival_step[0]),
-        success=np.asarray(stats.success[0]),
-        length=np.asarray(length),
-    )
-
-
 class Evaluator:
     """Runs settings for one policy, compiling one rollout program per array shape.
 
@@ -186,7 +167,9 @@ class Evaluator:
             compile_s=compile_s,
             cost_compile_s=cost_compile_s,
             robot_steps_per_s=robot_steps / max(rollout_s, 1e-9),
-            trajectory=None if positions is None else _trajectory(state, positions, stats),
+            trajectory=None
+            if positions is None
+            else trajectory_record(_index(state, 0), positions, stats),
             **metrics,
         )
 
