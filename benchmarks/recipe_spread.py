@@ -5,7 +5,12 @@ Trains the preset once per seed (``python train.py --preset P --seed S`` into
 run's best policy on the paper's protocol (circle and random, 6/10/14/16/20 robots, 100
 episodes, physical and authors' conditions) and prints one table: success per seed, the
 median over seeds, and the paper's RL-RVO row, with a mark on every figure below the
-paper's. Also writes ``OUT/spread.json``.
+paper's. Also writes ``OUT/spread.json``; each run's evaluation is kept in
+``OUT/seed-S/spread_eval.json`` (a rerun only evaluates what is new).
+
+``--then P2`` adds a fine-tune per seed: ``python train.py --preset P2 --seed S
+--init-policy OUT/seed-S`` into ``OUT/seed-S-P2``, evaluated the same way, so a two-phase
+recipe (e.g. ``default`` then ``scenes``) gets its own spread over the same seeds.
 
 With candidate selection (the default preset), seed S trains the candidates S, S+1, S+2,
 so seeds 3 apart or more never share a learner. The default's own seed (0, with 1 and 2)
@@ -13,6 +18,7 @@ is what the recipe was tuned on: leave it out.
 
     python benchmarks/recipe_spread.py --seeds 100,200,300 --out runs/spread
     python benchmarks/recipe_spread.py --seeds 100 --skip-training    # evaluate only
+    python benchmarks/recipe_spread.py --seeds 100,200,300 --out runs/spread --then scenes
 """
 
 from __future__ import annotations
@@ -29,13 +35,15 @@ SCENARIOS = ("circle", "random")
 CONDITIONS = ("physical", "authors")
 
 
-def train_seed(preset_name: str, seed: int, run_dir: Path) -> dict:
-    """Train (or resume, or keep) the run of ``seed``; its wall time and iterations."""
+def train_seed(preset_name: str, seed: int, run_dir: Path, init_policy: str | None = None) -> dict:
+    """Train (or resume, or keep) the run of ``seed``, from ``init_policy`` if given (a
+    fine-tune); its wall time and iterations."""
     from rvojax.config import preset
     from rvojax.training import train
     from rvojax.training.run_dir import RunDirectory
 
-    config = preset(preset_name, seed=seed)
+    overrides = {} if init_policy is None else {"init_policy": init_policy}
+    config = preset(preset_name, seed=seed, **overrides)
     if (run_dir / "final" / "policy.npz").is_file() and not _stopped_early(run_dir):
         return {"seed": seed, "trained": "kept"}
     start = time.perf_counter()
@@ -57,7 +65,27 @@ def _stopped_early(run_dir: Path) -> bool:
 
 
 def evaluate_run(run_dir: Path, episodes: int, workers: int) -> dict:
-    """``{conditions: {scenario: {robots: success}}}`` of the run's best policy."""
+    """``{conditions: {scenario: {robots: success}}}`` of the run's best policy, read
+    from ``spread_eval.json`` when it was evaluated before at these episodes and this
+    very policy file."""
+    import hashlib
+
+    policy_hash = hashlib.sha256((run_dir / "best" / "policy.npz").read_bytes()).hexdigest()
+    cache = run_dir / "spread_eval.json"
+    if cache.is_file():
+        stored = json.loads(cache.read_text())
+        if stored["episodes"] == episodes and stored["policy_sha256"] == policy_hash:
+            return {
+                c: {s: {int(n): v for n, v in t.items()} for s, t in by_scenario.items()}
+                for c, by_scenario in stored["success"].items()
+            }
+    table = _evaluate_best(run_dir, episodes, workers)
+    record = {"episodes": episodes, "policy_sha256": policy_hash, "success": table}
+    cache.write_text(json.dumps(record, indent=2))
+    return table
+
+
+def _evaluate_best(run_dir: Path, episodes: int, workers: int) -> dict:
     from rvojax.evaluation import evaluate
 
     results = evaluate(
@@ -74,7 +102,7 @@ def evaluate_run(run_dir: Path, episodes: int, workers: int) -> dict:
     return table
 
 
-def spread_table(per_seed: dict[int, dict]) -> str:
+def spread_table(per_seed: dict[str, dict]) -> str:
     """Markdown: a row per seed and conditions, the median, the paper's row; ``*`` marks
     a success below the paper's."""
     from rvojax.evaluation import PAPER_RESULTS
@@ -110,37 +138,57 @@ def spread_table(per_seed: dict[int, dict]) -> str:
 
 
 def main() -> None:
+    from rvojax.config import PRESETS
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--preset", default="default", help="training preset")
+    presets = sorted(PRESETS)
+    parser.add_argument("--preset", default="default", choices=presets, help="training preset")
     parser.add_argument("--seeds", default="100,200,300", help="comma list of seeds")
     parser.add_argument("--out", default="runs/spread", help="parent of the seeds' run dirs")
     parser.add_argument("--episodes", type=int, default=100, help="episodes per setting")
     parser.add_argument("--workers", type=int, default=2, help="evaluation processes")
     parser.add_argument("--skip-training", action="store_true", help="evaluate existing runs")
+    parser.add_argument(
+        "--then",
+        metavar="PRESET",
+        choices=presets,
+        help="also fine-tune each seed's best policy with this preset (same seed) and "
+        "evaluate it: a two-phase recipe's spread",
+    )
     args = parser.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
     out = Path(args.out)
-    per_seed, training = {}, []
+    # (label, preset, run-directory suffix); the fine-tune starts from the first phase's run.
+    phases = [(args.preset, args.preset, "")]
+    if args.then:
+        phases.append((f"{args.then} after {args.preset}", args.then, f"-{args.then}"))
+    tables: dict[str, dict[str, dict]] = {label: {} for label, _, _ in phases}
+    training = []
     for seed in seeds:
-        run_dir = out / f"seed-{seed}"
-        if not args.skip_training:
-            training.append(train_seed(args.preset, seed, run_dir))
-            print(json.dumps(training[-1]), flush=True)
-        if not (run_dir / "best" / "policy.npz").is_file():
-            print(f"seed {seed}: no best policy in {run_dir}, skipped", file=sys.stderr)
-            continue
-        per_seed[seed] = evaluate_run(run_dir, args.episodes, args.workers)
-        print(json.dumps({"seed": seed, "success": per_seed[seed]}), flush=True)
-    if not per_seed:
+        first_run = out / f"seed-{seed}"
+        for label, name, suffix in phases:
+            run_dir = out / f"seed-{seed}{suffix}"
+            init = str(first_run) if suffix else None
+            if not args.skip_training and (init is None or (first_run / "best").is_dir()):
+                training.append({"phase": label, **train_seed(name, seed, run_dir, init)})
+                print(json.dumps(training[-1]), flush=True)
+            if not (run_dir / "best" / "policy.npz").is_file():
+                print(f"{run_dir}: no best policy, skipped", file=sys.stderr)
+                continue
+            table = evaluate_run(run_dir, args.episodes, args.workers)
+            tables[label][str(seed)] = table
+            print(json.dumps({"phase": label, "seed": seed, "success": table}), flush=True)
+    if not any(tables.values()):
         raise SystemExit("no run to evaluate")
-    table = spread_table(per_seed)
-    print(table)
+    text = "\n\n".join(f"{label}:\n{spread_table(t)}" for label, t in tables.items() if t)
+    print(text)
     record = {
         "preset": args.preset,
+        "then": args.then,
         "episodes": args.episodes,
         "training": training,
-        "success": {str(k): v for k, v in per_seed.items()},
-        "table": table,
+        "success": tables,
+        "table": text,
     }
     (out / "spread.json").write_text(json.dumps(record, indent=2))
 
