@@ -207,10 +207,7 @@ class EnvParams:
         scripts' action scale ``mu = 1.0`` (``policy_test.py``: ``acceler_vel=1.0``, for
         a policy trained with 0.5). Use it to compare with the paper; the physical
         :meth:`evaluation` stays the default everywhere else."""
-        values: dict[str, Any] = {name: True for name in AUTHORS_RULES}
-        values["action_scale"] = AUTHORS_ACTION_SCALE
-        values.update(overrides)
-        return cls.evaluation(**values)
+        return cls.evaluation().under_authors_rules().replace(**overrides)
 
     def under_authors_rules(self) -> EnvParams:
         """These parameters with every authors'-simulator rule on and the test scripts'
@@ -648,9 +645,15 @@ class NavigationEnv:
         return next_obs, next_state, reward, terminated, truncated, info
 
 
+def _environment_axes(params: EnvParams) -> list[int | None]:
+    """Per leaf of ``params``: 0 for a per-environment array (:func:`stack_params`),
+    None for a value every environment shares."""
+    return [0 if np.ndim(leaf) > 0 else None for leaf in jax.tree.leaves(params)]
+
+
 def per_environment(params: EnvParams) -> bool:
     """Whether ``params`` holds per-environment values (:func:`stack_params`)."""
-    return any(np.ndim(leaf) > 0 for leaf in jax.tree.leaves(params))
+    return 0 in _environment_axes(params)
 
 
 def vmap_envs(fn: Callable[..., Any], params: EnvParams) -> Callable[..., Any]:
@@ -659,7 +662,7 @@ def vmap_envs(fn: Callable[..., Any], params: EnvParams) -> Callable[..., Any]:
     Shared leaves pass through unchanged, so a Python-bool rule stays a trace-time
     constant: for ordinary ``params`` this is ``jax.vmap(fn, in_axes=(0, ..., None))``."""
     leaves, treedef = jax.tree.flatten(params)
-    axes = [0 if np.ndim(leaf) > 0 else None for leaf in leaves]
+    axes = _environment_axes(params)
 
     def call(*args: Any) -> Any:
         def one(*inputs: Any) -> Any:
