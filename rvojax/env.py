@@ -304,15 +304,16 @@ class EnvState:
         )
 
 
-def collision_flags(state: EnvState, margin: float | Array, present: Array) -> Array:
-    """``(N,)`` bool: each present robot's body inflated by ``margin`` touches another
-    present robot's body, a static disc or a line segment."""
+def contacts(state: EnvState, margin: float | Array, present: Array) -> tuple[Array, Array]:
+    """What each present robot's body, inflated by ``margin``, touches: ``(robots (N, N),
+    obstacles (N,))`` bool, ``robots[i, j]`` for another present robot ``j``'s body and
+    ``obstacles[i]`` for a static disc or a line segment."""
     p, r = state.position, state.radius
     n = p.shape[0]
     gap = geo.norm(p[None, :, :] - p[:, None, :])
     limit = r[:, None] + margin + r[None, :]
     others = present[None, :] & ~jnp.eye(n, dtype=bool)
-    robot_hit = jnp.any(others & (gap <= limit), axis=1)
+    robot_hit = present[:, None] & others & (gap <= limit)
     disc_gap = geo.norm(state.disc_position[None, :, :] - p[:, None, :])
     disc_limit = r[:, None] + margin + state.disc_radius[None, :]
     disc_hit = jnp.any(state.disc_mask[None, :] & (disc_gap <= disc_limit), axis=1)
@@ -320,7 +321,14 @@ def collision_flags(state: EnvState, margin: float | Array, present: Array) -> A
         p[:, None, :], state.segment[None, :, 0, :], state.segment[None, :, 1, :]
     )
     seg_hit = jnp.any(state.segment_mask[None, :] & (seg_gap <= (r + margin)[:, None]), axis=1)
-    return present & (robot_hit | disc_hit | seg_hit)
+    return robot_hit, present & (disc_hit | seg_hit)
+
+
+def collision_flags(state: EnvState, margin: float | Array, present: Array) -> Array:
+    """``(N,)`` bool: each present robot's body inflated by ``margin`` touches another
+    present robot's body, a static disc or a line segment (:func:`contacts`)."""
+    robots, obstacles = contacts(state, margin, present)
+    return jnp.any(robots, axis=1) | obstacles
 
 
 def _command(

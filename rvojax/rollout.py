@@ -19,10 +19,17 @@ import numpy as np
 from flax import struct
 
 from rvojax.controller import Controller
-from rvojax.env import EnvParams, EnvState, NavigationEnv
+from rvojax.env import EnvParams, EnvState, NavigationEnv, contacts
 from rvojax.observation import Observation
 
 Array = jax.Array
+
+# What an episode's first collision hit, in :attr:`EpisodeStats.first_hit` (index = code).
+# A robot that had stopped (arrived, or collided and stayed) is told apart from a moving
+# one because only the moving robot could avoid the contact: in the random scenario most
+# collisions of a circle-trained policy are robots driving into robots parked on their
+# goals (BENCHMARKS.md).
+HIT_KINDS = ("none", "moving robot", "stopped robot", "obstacle")
 
 
 @struct.dataclass
@@ -42,6 +49,9 @@ class EpisodeStats:
         steps (m/s; ``post_train.py`` of the authors' code).
       arrived, collided: ``(E, N)`` per-robot outcome.
       arrival_step: ``(E, N)`` step of arrival (0 if the robot never arrived).
+      first_hit: ``(E,)`` int32, what the episode's first collision hit, an index into
+        :data:`HIT_KINDS` (0 without a collision). When several robots collide in that
+        step: a stopped robot before a moving one before an obstacle.
     """
 
     success: Array
@@ -54,6 +64,7 @@ class EpisodeStats:
     arrived: Array
     collided: Array
     arrival_step: Array
+    first_hit: Array
 
 
 def trajectory_record(
@@ -95,6 +106,7 @@ class _Carry:
     moving_steps: Array
     team_speed_sum: Array
     arrival_step: Array
+    first_hit: Array
 
 
 def reset_episodes(
@@ -232,7 +244,19 @@ def _episode_stats(carry: _Carry) -> EpisodeStats:
         arrived=arrived,
         collided=collided,
         arrival_step=carry.arrival_step,
+        first_hit=carry.first_hit,
     )
+
+
+def _hit_kind(before: EnvState, after: EnvState, collided_now: Array, params: EnvParams) -> Array:
+    """``()`` int32 :data:`HIT_KINDS` code of what the robots ``collided_now`` (``(N,)``)
+    touch in ``after``, judged by who was stopped in ``before`` (0 if none collided)."""
+    robots, obstacles = contacts(after, params.collision_margin, before.present(params))
+    robots = robots & collided_now[:, None]
+    stopped = jnp.any(robots & before.stopped[None, :])
+    moving = jnp.any(robots & ~before.stopped[None, :])
+    obstacle = jnp.any(obstacles & collided_now)
+    return jnp.select([stopped, moving, obstacle], [2, 1, 3], 0).astype(jnp.int32)
 
 
 def _run_batch(
@@ -258,6 +282,7 @@ def _run_batch(
         moving_steps=jnp.zeros((e, n), jnp.int32),
         team_speed_sum=jnp.zeros(e),
         arrival_step=jnp.zeros((e, n), jnp.int32),
+        first_hit=jnp.zeros(e, jnp.int32),
     )
     robots = jnp.maximum(jnp.sum(state.active, axis=1), 1)
 
@@ -279,6 +304,9 @@ def _run_batch(
         # The speed driven during the step (a robot arriving now ends it at rest).
         speed = jnp.where(acting, info["speed"], 0.0)
         arrived_now = info["arrived_now"] & live[:, None]
+        hit = jax.vmap(_hit_kind, in_axes=(0, 0, 0, None))(
+            carry.state, new_state, info["collided_now"] & live[:, None], params
+        )
         return _Carry(
             state=jax.tree.map(keep, new_state, carry.state),
             obs=jax.tree.map(keep, obs, carry.obs),
@@ -288,6 +316,7 @@ def _run_batch(
             moving_steps=carry.moving_steps + acting.astype(jnp.int32),
             team_speed_sum=carry.team_speed_sum + jnp.sum(speed, axis=1) / robots,
             arrival_step=jnp.where(arrived_now, t + 1, carry.arrival_step),
+            first_hit=jnp.where(carry.first_hit == 0, hit, carry.first_hit),
         )
 
     # Positions (and snapshots) are written into preallocated buffers (empty ones when

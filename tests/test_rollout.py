@@ -12,7 +12,7 @@ import pytest
 
 from rvojax import CircleScenario, EnvParams, LayoutScenario, NavigationEnv
 from rvojax.baselines.desired import DesiredVelocityController
-from rvojax.rollout import run_episodes
+from rvojax.rollout import HIT_KINDS, run_episodes
 
 # These programs run for milliseconds: compile them without LLVM's optimisation passes
 # (the same XLA graph, about half the compile time).
@@ -102,3 +102,25 @@ def test_lone_robot_arrival_time(params, ramp_speeds):
     path = np.linalg.norm(np.diff(positions[0], axis=0), axis=-1).sum(axis=0)
     per_robot = path / (stats.arrival_step[0] * params.dt)
     assert stats.mean_speed[0] == pytest.approx(per_robot.mean(), rel=2e-3)
+
+
+@pytest.mark.parametrize(
+    ("start", "goal", "discs", "kind"),
+    [
+        # The second robot starts on its goal: it arrives at once and stands in the way.
+        ([[0.0, 0.0], [3.0, 0.0]], [[6.0, 0.0], [3.0, 0.0]], None, "stopped robot"),
+        ([[0.0, 0.0], [6.0, 0.0]], [[6.0, 0.0], [0.0, 0.0]], None, "moving robot"),
+        ([[0.0, 0.0]], [[6.0, 0.0]], [[3.0, 0.0, 0.3]], "obstacle"),
+        ([[0.0, 0.0], [0.0, 3.0]], [[6.0, 0.0], [6.0, 3.0]], None, "none"),
+    ],
+    ids=["stopped", "moving", "obstacle", "none"],
+)
+def test_first_hit_names_what_the_collision_hit(start, goal, discs, kind):
+    # The naive controller drives straight at the goal, through whatever is in the way.
+    heading = [0.0 if g[0] > s[0] else math.pi for s, g in zip(start, goal, strict=True)]
+    env = NavigationEnv(LayoutScenario(start, goal, heading=heading, discs=discs))
+    params = EnvParams.evaluation()
+    run = quick_jit(lambda keys: run_episodes(env, params, CONTROLLER, keys))
+    stats, _ = jax.tree.map(np.asarray, run(jax.random.split(jax.random.key(2), 1)))
+    assert HIT_KINDS[int(stats.first_hit[0])] == kind
+    assert bool(stats.collision[0]) == (kind != "none")

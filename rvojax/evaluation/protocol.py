@@ -27,7 +27,10 @@ Reported per setting (the paper's definitions, ``post_train.py`` of the authors'
   :attr:`~rvojax.rollout.EpisodeStats.mean_speed`: each robot's mean forward speed over
   the steps it was still moving, averaged over the robots of the episode.
 * ``collisions`` / ``timeouts``: number of episodes that ended with a collision / with
-  robots still moving at the step limit.
+  robots still moving at the step limit; ``collisions_stopped_robot``,
+  ``collisions_moving_robot`` and ``collisions_obstacle`` split the collisions by what
+  the first one hit (:data:`~rvojax.rollout.HIT_KINDS`): a robot that had stopped
+  (arrived), a moving robot, a wall or disc.
 * ``action_cost_ms``: median wall time of one jitted controller call for ONE environment
   (all its robots), after compilation, divided by the robot count: the cost of one
   control action per robot. The calls cycle through the states episode 0 passed every
@@ -50,7 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rvojax.env import EnvParams
-from rvojax.rollout import EpisodeStats
+from rvojax.rollout import HIT_KINDS, EpisodeStats
 from rvojax.scenarios import (
     RANDOMISED_CORRIDOR,
     Layout,
@@ -221,6 +224,8 @@ class SettingResult:
         reused) (s).
       cost_compile_s: compilation of the one-environment controller call (s).
       draw_s: drawing the episodes' layouts, compilation included (s).
+      collisions_stopped_robot, collisions_moving_robot, collisions_obstacle: the
+        ``collisions`` split by what the first one hit (the module docstring).
       trajectory: (not serialised) episode 0's positions and layout, for the plots.
     """
 
@@ -250,6 +255,9 @@ class SettingResult:
     team_speed_std: float
     conditions: str = "physical"
     draw_s: float = 0.0
+    collisions_stopped_robot: int = 0
+    collisions_moving_robot: int = 0
+    collisions_obstacle: int = 0
     trajectory: dict[str, np.ndarray] | None = dataclasses.field(default=None, repr=False)
 
     def summary(self) -> dict[str, Any]:
@@ -269,6 +277,12 @@ def summarize(stats: EpisodeStats) -> dict[str, Any]:
     travel = np.asarray(stats.travel_steps, np.float64)[success]
     speed = np.asarray(stats.mean_speed, np.float64)
     arrived = np.asarray(stats.arrived, bool)
+    hits = np.bincount(np.asarray(stats.first_hit), minlength=len(HIT_KINDS))
+    by_hit = {
+        f"collisions_{kind.replace(' ', '_')}": int(hits[code])
+        for code, kind in enumerate(HIT_KINDS)
+    }
+    del by_hit["collisions_none"]
     return dict(
         episodes=int(success.size),
         success_rate=float(success.mean()),
@@ -284,4 +298,5 @@ def summarize(stats: EpisodeStats) -> dict[str, Any]:
         arrived_fraction=float(arrived.sum() / max(arrived.shape[1] * arrived.shape[0], 1)),
         team_speed_mean=float(np.mean(stats.team_speed)),
         team_speed_std=float(np.std(stats.team_speed)),
+        **by_hit,
     )

@@ -132,10 +132,12 @@ def _failures_section(
     conditions: Sequence[str],
     scenarios: Sequence[str],
 ) -> list[str]:
-    """Collisions, timeouts and action cost of every setting (ours only)."""
+    """Collisions (with, in brackets, those that hit a stopped robot), timeouts and
+    action cost of every setting (ours only)."""
     out = ["### Failures and cost (ours)", ""]
     header = ["Scenario", "Robots"]
-    for group in ("Collisions", "Timeouts", "Action cost (ms/robot)"):
+    groups = ("Collisions (with a stopped robot)", "Timeouts", "Action cost (ms/robot)")
+    for group in groups:
         header += [f"{group}: {_label(c, conditions)}" for c in columns]
     out.append(_row(header))
     out.append("|" + "|".join(["---"] + ["---:"] * (len(header) - 1)) + "|")
@@ -143,12 +145,19 @@ def _failures_section(
         for n in sorted({r["robots"] for r in rows if r["scenario"] == scenario}):
             got = [by.get((*c, scenario, n)) for c in columns]
             cells = [scenario, str(n)]
-            cells += [str(r["collisions"]) if r else "" for r in got]
+            cells += [_collisions(r) if r else "" for r in got]
             cells += [str(r["timeouts"]) if r else "" for r in got]
             cells += [f"{r['action_cost_ms']:.4f}" if r else "" for r in got]
             out.append(_row(cells))
     out.append("")
     return out
+
+
+def _collisions(row: Row) -> str:
+    """``"12 (5)"``: collisions, then those whose first contact was a stopped robot
+    (results written before that split was measured show the count alone)."""
+    stopped = row.get("collisions_stopped_robot")
+    return str(row["collisions"]) + ("" if stopped is None else f" ({stopped})")
 
 
 def markdown_table(results: Sequence[SettingResult | Row], paper: bool = True) -> str:

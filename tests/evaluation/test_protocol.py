@@ -37,10 +37,13 @@ def test_summarize_definitions():
         arrived=np.array([[1, 1], [1, 1], [0, 0], [1, 0]], bool),
         collided=np.array([[0, 0], [0, 0], [1, 1], [0, 0]], bool),
         arrival_step=np.zeros((4, 2), np.int32),
+        first_hit=np.array([0, 0, 2, 0], np.int32),
     )
     m = summarize(stats)
     # Counts and integer step numbers: exact.
     assert m["success_rate"] == 0.5 and m["collisions"] == 1 and m["timeouts"] == 1
+    assert (m["collisions_stopped_robot"], m["collisions_moving_robot"]) == (1, 0)
+    assert m["collisions_obstacle"] == 0 and "collisions_none" not in m
     assert m["travel_time_mean"] == 90.0 and m["travel_time_std"] == 10.0  # successes only
     assert m["avg_speed_mean"] == pytest.approx(0.6)  # over all episodes
     assert m["avg_speed_std"] == pytest.approx(np.std([1.0, 0.8, 0.5, 0.1]))

@@ -67,7 +67,7 @@ def test_table_shows_our_numbers_beside_the_papers():
         "0.52/0.21",  # NH-ORCA random 20 speed
         "123.46/7.00",
         "0.99/0.05",
-        "| circle | 20 | 3 | 2 | 0.0123 |",
+        "| circle | 20 | 3 (0) | 2 | 0.0123 |",
     ):
         assert text in table, text
     assert "| 20 | 0.50 | 0.90 | 0.80 | - |" in table  # no success: travel time undefined
@@ -81,7 +81,17 @@ def test_table_leaves_settings_a_policy_did_not_run_empty():
     rows = [fake_result(robots=6), fake_result(robots=10, policy="desired")]
     table = markdown_table(rows, paper=False)
     assert "| 6 | 0.50 |  | 123.46/7.00 |  | 0.50/0.25 |  | 0.99/0.05 |  |" in table
-    assert "| circle | 10 |  | 3 |  | 2 |  | 0.0123 |" in table
+    assert "| circle | 10 |  | 3 (0) |  | 2 |  | 0.0123 |" in table
+
+
+def test_failures_split_collisions_by_what_they_hit():
+    row = fake_result(collisions=5, collisions_stopped_robot=3, collisions_moving_robot=2)
+    assert "| circle | 6 | 5 (3) | 2 | 0.0123 |" in markdown_table([row])
+    # results.json written before the split was measured: the count alone.
+    old = row.to_json()
+    for key in ("collisions_stopped_robot", "collisions_moving_robot", "collisions_obstacle"):
+        del old[key]
+    assert "| circle | 6 | 5 | 2 | 0.0123 |" in markdown_table([old])
 
 
 def test_table_puts_the_papers_columns_beside_the_authors_conditions():
@@ -93,7 +103,10 @@ def test_table_puts_the_papers_columns_beside_the_authors_conditions():
     assert "| 6 | 0.70 | 0.60 | 1 | 1 |" in table
     assert "0.80/0.25 | 0.90/0.25 | 1.09/0.06 |" in table  # team speeds, then RL-RVO's
     assert "Success: `orca` physical | Success: `orca` authors | Success: RL-RVO" in table
-    assert "Collisions: `orca` physical | Collisions: `orca` authors" in table
+    assert (
+        "Collisions (with a stopped robot): `orca` physical | "
+        "Collisions (with a stopped robot): `orca` authors"
+    ) in table
 
 
 def test_write_outputs_without_figures(tmp_path):
