@@ -324,13 +324,6 @@ def contacts(state: EnvState, margin: float | Array, present: Array) -> tuple[Ar
     return robot_hit, present & (disc_hit | seg_hit)
 
 
-def collision_flags(state: EnvState, margin: float | Array, present: Array) -> Array:
-    """``(N,)`` bool: each present robot's body inflated by ``margin`` touches another
-    present robot's body, a static disc or a line segment (:func:`contacts`)."""
-    robots, obstacles = contacts(state, margin, present)
-    return jnp.any(robots, axis=1) | obstacles
-
-
 def _command(
     velocity: Array, action: Array, commanded: Array, params: EnvParams
 ) -> tuple[Array, Array]:
@@ -393,14 +386,30 @@ def _move(
     return moved, linear
 
 
+# What a robot's collision hit (``info["hit_now"]``, an index into this tuple). The
+# codes rise with how telling the contact is, so the largest over an episode's robots
+# names it: a robot that had stopped (arrived, or collided and stayed) could not have
+# avoided the contact, only the moving one could; in the random scenario most
+# collisions of a circle-trained policy are robots driving into robots parked on their
+# goals (BENCHMARKS.md).
+HIT_KINDS = ("none", "obstacle", "moving robot", "stopped robot")
+
+
 def _events(
     state: EnvState, moved: EnvState, acting: Array, params: EnvParams
-) -> tuple[Array, Array]:
-    """``(N,)`` bool ``(collided_now, arrived_now)`` of the ``acting`` robots after the
-    move from ``state`` to ``moved``; a robot that collides does not arrive."""
-    collided_now = acting & collision_flags(moved, params.collision_margin, state.present(params))
+) -> tuple[Array, Array, Array]:
+    """``(N,)`` ``(collided_now, arrived_now, hit_now)`` of the ``acting`` robots after the
+    move from ``state`` to ``moved``: a robot that collides does not arrive; ``hit_now``
+    (int32) is the :data:`HIT_KINDS` code of what it touched, the highest when several
+    (0 without a collision), judged by who had stopped in ``state``."""
+    robots, obstacles = contacts(moved, params.collision_margin, state.present(params))
+    collided_now = acting & (jnp.any(robots, axis=1) | obstacles)
+    stopped = jnp.any(robots & state.stopped[None, :], axis=1)
+    moving = jnp.any(robots & ~state.stopped[None, :], axis=1)
+    hit = jnp.select([stopped, moving, obstacles], [3, 2, 1], 0)
+    hit_now = jnp.where(collided_now, hit, 0).astype(jnp.int32)
     reached = geo.norm(moved.goal - moved.position) <= params.goal_tolerance
-    return collided_now, acting & reached & ~collided_now
+    return collided_now, acting & reached & ~collided_now, hit_now
 
 
 class NavigationEnv:
@@ -513,10 +522,11 @@ class NavigationEnv:
         Returns:
           ``(obs, state, reward (N,), terminated (N,), truncated (N,), info)``. ``info``
           holds ``(N,)`` ``arrived``/``collided`` (whole episode so far),
-          ``arrived_now``/``collided_now`` (this step), ``acting`` (the robots whose
-          reward is a learning sample), ``speed`` (each robot's forward speed during this
-          step, m/s; robots that stop this step end it with zero velocity) and scalars
-          ``episode_done``,
+          ``arrived_now``/``collided_now`` (this step), ``hit_now`` (``(N,)`` int32, what
+          each collision of this step hit: an index into :data:`HIT_KINDS`), ``acting``
+          (the robots whose reward is a learning sample), ``speed`` (each robot's forward
+          speed during this step, m/s; robots that stop this step end it with zero
+          velocity) and scalars ``episode_done``,
           ``episode_success`` and ``episode_length``.
         """
         del key
@@ -538,7 +548,7 @@ class NavigationEnv:
         min_collision_time = jnp.min(terms.collision_time, axis=1, initial=jnp.inf)
 
         moved, linear = _move(state, command, judged, acting, params)
-        collided_now, arrived_now = _events(state, moved, acting, params)
+        collided_now, arrived_now, hit_now = _events(state, moved, acting, params)
         # A robot that stops this step is a static obstacle from now on: zero velocity, so
         # its neighbours' next observation and reward see it with a VO apex at 0.
         stopped_now = arrived_now | collided_now
@@ -567,6 +577,7 @@ class NavigationEnv:
             "collided": new_state.collided,
             "arrived_now": arrived_now,
             "collided_now": collided_now,
+            "hit_now": hit_now,
             "acting": acting,
             "episode_done": episode_done,
             "episode_success": episode_done & success,

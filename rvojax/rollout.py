@@ -19,17 +19,10 @@ import numpy as np
 from flax import struct
 
 from rvojax.controller import Controller
-from rvojax.env import EnvParams, EnvState, NavigationEnv, contacts
+from rvojax.env import EnvParams, EnvState, NavigationEnv
 from rvojax.observation import Observation
 
 Array = jax.Array
-
-# What an episode's first collision hit, in :attr:`EpisodeStats.first_hit` (index = code).
-# A robot that had stopped (arrived, or collided and stayed) is told apart from a moving
-# one because only the moving robot could avoid the contact: in the random scenario most
-# collisions of a circle-trained policy are robots driving into robots parked on their
-# goals (BENCHMARKS.md).
-HIT_KINDS = ("none", "moving robot", "stopped robot", "obstacle")
 
 
 @struct.dataclass
@@ -50,8 +43,8 @@ class EpisodeStats:
       arrived, collided: ``(E, N)`` per-robot outcome.
       arrival_step: ``(E, N)`` step of arrival (0 if the robot never arrived).
       first_hit: ``(E,)`` int32, what the episode's first collision hit, an index into
-        :data:`HIT_KINDS` (0 without a collision). When several robots collide in that
-        step: a stopped robot before a moving one before an obstacle.
+        :data:`~rvojax.env.HIT_KINDS` (0 without a collision; the highest code when
+        several robots collide in that step).
     """
 
     success: Array
@@ -248,17 +241,6 @@ def _episode_stats(carry: _Carry) -> EpisodeStats:
     )
 
 
-def _hit_kind(before: EnvState, after: EnvState, collided_now: Array, params: EnvParams) -> Array:
-    """``()`` int32 :data:`HIT_KINDS` code of what the robots ``collided_now`` (``(N,)``)
-    touch in ``after``, judged by who was stopped in ``before`` (0 if none collided)."""
-    robots, obstacles = contacts(after, params.collision_margin, before.present(params))
-    robots = robots & collided_now[:, None]
-    stopped = jnp.any(robots & before.stopped[None, :])
-    moving = jnp.any(robots & ~before.stopped[None, :])
-    obstacle = jnp.any(obstacles & collided_now)
-    return jnp.select([stopped, moving, obstacle], [2, 1, 3], 0).astype(jnp.int32)
-
-
 def _run_batch(
     env: NavigationEnv,
     params: EnvParams,
@@ -304,9 +286,7 @@ def _run_batch(
         # The speed driven during the step (a robot arriving now ends it at rest).
         speed = jnp.where(acting, info["speed"], 0.0)
         arrived_now = info["arrived_now"] & live[:, None]
-        hit = jax.vmap(_hit_kind, in_axes=(0, 0, 0, None))(
-            carry.state, new_state, info["collided_now"] & live[:, None], params
-        )
+        hit = jnp.max(jnp.where(live[:, None], info["hit_now"], 0), axis=1)
         return _Carry(
             state=jax.tree.map(keep, new_state, carry.state),
             obs=jax.tree.map(keep, obs, carry.obs),

@@ -25,8 +25,8 @@ from rvojax import (
     RandomScenario,
 )
 from rvojax.env import (
-    collision_flags,
     conditions_batch,
+    contacts,
     per_environment,
     stack_params,
     vmap_envs,
@@ -54,7 +54,7 @@ KEY = jax.random.key(0)
 _reset = quick_jit(ENV.reset)
 _step_env = quick_jit(ENV.step_env)
 _step = quick_jit(ENV.step)
-_collision_flags = quick_jit(collision_flags)
+_contacts = quick_jit(contacts)
 
 
 @pytest.fixture(scope="module")
@@ -240,7 +240,8 @@ def test_collision_rules_train_vs_evaluation(scene, position, discs, segments, t
         assert bool(info["collided_now"][0]) == hit
         assert bool(terminated[0]) == hit and not truncated[0]
         margin = params.collision_margin
-        assert bool(np.asarray(_collision_flags(state, margin, state.active))[0]) == hit
+        robots, obstacles = _contacts(state, margin, state.active)
+        assert bool(np.any(robots[0]) | obstacles[0]) == hit
 
 
 def test_reset_on_collision_truncates_the_others(scene):

@@ -12,7 +12,8 @@ import pytest
 
 from rvojax import CircleScenario, EnvParams, LayoutScenario, NavigationEnv
 from rvojax.baselines.desired import DesiredVelocityController
-from rvojax.rollout import HIT_KINDS, run_episodes
+from rvojax.env import HIT_KINDS
+from rvojax.rollout import run_episodes
 
 # These programs run for milliseconds: compile them without LLVM's optimisation passes
 # (the same XLA graph, about half the compile time).

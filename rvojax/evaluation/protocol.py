@@ -29,7 +29,7 @@ Reported per setting (the paper's definitions, ``post_train.py`` of the authors'
 * ``collisions`` / ``timeouts``: number of episodes that ended with a collision / with
   robots still moving at the step limit; ``collisions_stopped_robot``,
   ``collisions_moving_robot`` and ``collisions_obstacle`` split the collisions by what
-  the first one hit (:data:`~rvojax.rollout.HIT_KINDS`): a robot that had stopped
+  the first one hit (:data:`~rvojax.env.HIT_KINDS`): a robot that had stopped
   (arrived), a moving robot, a wall or disc.
 * ``action_cost_ms``: median wall time of one jitted controller call for ONE environment
   (all its robots), after compilation, divided by the robot count: the cost of one
@@ -52,8 +52,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rvojax.env import EnvParams
-from rvojax.rollout import HIT_KINDS, EpisodeStats
+from rvojax.env import HIT_KINDS, EnvParams
+from rvojax.rollout import EpisodeStats
 from rvojax.scenarios import (
     RANDOMISED_CORRIDOR,
     Layout,
@@ -281,8 +281,8 @@ def summarize(stats: EpisodeStats) -> dict[str, Any]:
     by_hit = {
         f"collisions_{kind.replace(' ', '_')}": int(hits[code])
         for code, kind in enumerate(HIT_KINDS)
+        if code  # "none": the episodes without a collision
     }
-    del by_hit["collisions_none"]
     return dict(
         episodes=int(success.size),
         success_rate=float(success.mean()),

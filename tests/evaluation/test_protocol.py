@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from rvojax.env import EnvParams
+from rvojax.env import HIT_KINDS, EnvParams
 from rvojax.evaluation import (
     PAPER_RESULTS,
     EvaluationError,
@@ -37,7 +37,7 @@ def test_summarize_definitions():
         arrived=np.array([[1, 1], [1, 1], [0, 0], [1, 0]], bool),
         collided=np.array([[0, 0], [0, 0], [1, 1], [0, 0]], bool),
         arrival_step=np.zeros((4, 2), np.int32),
-        first_hit=np.array([0, 0, 2, 0], np.int32),
+        first_hit=np.array([0, 0, HIT_KINDS.index("stopped robot"), 0], np.int32),
     )
     m = summarize(stats)
     # Counts and integer step numbers: exact.
