@@ -30,7 +30,7 @@ def main() -> None:
     curve = rendering.validation_curve(records)
     if not curve:
         parser.error(f"{log} holds no validation record")
-    robots = sorted({n for point in curve for n in point["robots"]})
+    robots = rendering.validation_settings(curve)
     # With candidate selection, the seed of the learner each validation scored.
     selections = [r["selection"] for r in records if "selection" in r]
     seeds = selections[-1]["seeds"] if selections else None

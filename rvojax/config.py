@@ -206,6 +206,10 @@ class StageConfig:
         return PooledScenario(scenario, size=self.layout_pool) if self.layout_pool > 0 else scenario
 
 
+# The scenarios a validation can run (several of them comma-separated).
+VALIDATION_SCENARIOS = ("circle", "random")
+
+
 @dataclasses.dataclass(frozen=True)
 class ValidationConfig:
     """Periodic evaluation during training, on seeds disjoint from ``eval.py``'s.
@@ -213,8 +217,11 @@ class ValidationConfig:
     Attributes:
       every: evaluate every this many iterations (0: only at the end of each stage).
       episodes: episodes per setting.
-      robots: robot numbers evaluated (circle scenario, paper protocol).
-      scenario: ``circle`` or ``random``.
+      robots: robot numbers evaluated (paper protocol).
+      scenario: ``circle``, ``random`` or ``circle,random``: with both, every robot
+        number is validated in each scenario and the score is the mean over all the
+        settings (results keyed ``"circle 10"``, ``"random 10"``, ... instead of
+        ``"10"``), so a fine-tune on mixed scenes keeps no checkpoint that lost one.
       seed: base seed of the validation episodes.
     """
 
@@ -224,10 +231,23 @@ class ValidationConfig:
     scenario: str = "circle"
     seed: int = 10_007
 
+    @property
+    def scenarios(self) -> tuple[str, ...]:
+        """The validated scenarios, in the order given."""
+        return tuple(self.scenario.split(","))
+
     def __post_init__(self) -> None:
         check_range("ValidationConfig", "every", self.every, 0, 10**7, integer=True)
         check_range("ValidationConfig", "episodes", self.episodes, 1, 10**6, integer=True)
-        check_choice("ValidationConfig", "scenario", self.scenario, ("circle", "random"))
+        if not isinstance(self.scenario, str):
+            raise ConfigError(
+                f"ValidationConfig.scenario must be one of {VALIDATION_SCENARIOS}, "
+                f"got {self.scenario!r}"
+            )
+        names = tuple(dict.fromkeys(part.strip() for part in self.scenario.split(",")))
+        for name in names:
+            check_choice("ValidationConfig", "scenario", name, VALIDATION_SCENARIOS)
+        object.__setattr__(self, "scenario", ",".join(names))
         check_range("ValidationConfig", "seed", self.seed, 0, 2**32 - 1, integer=True)
         if not all(is_concrete_number(r) for r in self.robots):
             raise ConfigError(f"ValidationConfig.robots must be robot numbers, got {self.robots!r}")

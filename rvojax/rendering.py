@@ -209,7 +209,9 @@ def validation_curve(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any
 
     Returns one ``{"iteration", "wall_s", "candidate", "robots": {n: success_rate}}``
     dict per validation, in log order (a resumed run's log continues the same iteration
-    count; ``candidate`` is the learner validated, 0 in a run without selection).
+    count; ``candidate`` is the learner validated, 0 in a run without selection). ``n``
+    is the robot number (int), or the setting's label such as ``"random 20"`` (str) in
+    a run validated in several scenarios; :func:`validation_settings` orders them.
     """
     curve = []
     for record in records:
@@ -221,10 +223,25 @@ def validation_curve(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any
                 "iteration": int(record["iteration"]),
                 "wall_s": float(record["wall_s"]),
                 "candidate": int(record.get("candidate", 0)),
-                "robots": {int(n): _finite(v.get("success_rate")) for n, v in validation.items()},
+                "robots": {
+                    int(n) if n.isdigit() else n: _finite(v.get("success_rate"))
+                    for n, v in validation.items()
+                },
             }
         )
     return curve
+
+
+def validation_settings(curve: Sequence[Mapping[str, Any]]) -> list[int | str]:
+    """Every setting of a :func:`validation_curve`, by scenario then robot number."""
+
+    def order(setting: int | str) -> tuple[str, int]:
+        if isinstance(setting, int):
+            return "", setting
+        scenario, _, robots = setting.rpartition(" ")
+        return scenario, int(robots) if robots.isdigit() else 0
+
+    return sorted({n for point in curve for n in point["robots"]}, key=order)
 
 
 def plot_training_curve(
@@ -252,7 +269,7 @@ def plot_training_curve(
     if not curve:
         raise ValueError("the metrics log holds no validation record")
     minutes = np.array([point["wall_s"] / 60.0 for point in curve])
-    robot_numbers = sorted({n for point in curve for n in point["robots"]})
+    robot_numbers = validation_settings(curve)
     colors = plt.get_cmap("tab10")(np.arange(len(robot_numbers)))
     fig, ax = plt.subplots(figsize=(6.4, 3.6), constrained_layout=True)
     learners = [point["candidate"] for point in curve]

@@ -51,14 +51,16 @@ def make_validator(config: TrainConfig) -> Callable[[Any], Results]:
     avg_speed_mean}}`` on the paper's protocol (deterministic action, true-contact
     collisions, 300 steps) over the held-out validation seeds; compiled once per setting.
 
-    Keys are the robot numbers as strings; ``travel_time_mean`` (steps, over successful
-    episodes) is None when no episode succeeded; ``avg_speed_mean`` is in m/s."""
+    Keys are the robot numbers as strings (``"circle 10"``, ``"random 10"``, ... when
+    ``validation.scenario`` names several scenarios, see :func:`setting_label`);
+    ``travel_time_mean`` (steps, over successful episodes) is None when no episode
+    succeeded; ``avg_speed_mean`` is in m/s."""
     runs = _programs(config)
 
     def validate(params: Any) -> Results:
         return {
-            str(robots): _summary(jax.device_get(run(params, _keys(config, robots))))
-            for robots, run in runs.items()
+            label: _summary(jax.device_get(run(params, _keys(config, robots))))
+            for (label, robots), run in runs.items()
         }
 
     return validate
@@ -69,20 +71,20 @@ def make_population_validator(config: TrainConfig) -> Callable[[Any], list[Resul
     for learners whose parameters are stacked on a leading axis, every learner's
     episodes in one program per setting (the same episodes for each learner)."""
     runs = {
-        robots: jax.jit(jax.vmap(run, in_axes=(0, None)))
-        for robots, run in _programs(config).items()
+        setting: jax.jit(jax.vmap(run, in_axes=(0, None)))
+        for setting, run in _programs(config).items()
     }
 
     def validate(stacked_params: Any) -> list[Results]:
         per_setting = {
-            robots: jax.device_get(run(stacked_params, _keys(config, robots)))
-            for robots, run in runs.items()
+            label: jax.device_get(run(stacked_params, _keys(config, robots)))
+            for (label, robots), run in runs.items()
         }
         learners = jax.tree.leaves(stacked_params)[0].shape[0]
         return [
             {
-                str(robots): _summary(jax.tree.map(lambda x, i=i: x[i], stats))
-                for robots, stats in per_setting.items()
+                label: _summary(jax.tree.map(lambda x, i=i: x[i], stats))
+                for label, stats in per_setting.items()
             }
             for i in range(learners)
         ]
@@ -90,19 +92,28 @@ def make_population_validator(config: TrainConfig) -> Callable[[Any], list[Resul
     return validate
 
 
-def _programs(config: TrainConfig) -> dict[int, Callable]:
-    """``{robots: run(params, keys)}`` of every validation setting of ``config``."""
+def setting_label(scenarios: tuple[str, ...], scenario: str, robots: int) -> str:
+    """The results key of one validation setting: ``"10"`` when one scenario is
+    validated, ``"random 10"`` when several are."""
+    return str(robots) if len(scenarios) == 1 else f"{scenario} {robots}"
+
+
+def _programs(config: TrainConfig) -> dict[tuple[str, int], Callable]:
+    """``{(label, robots): run(params, keys)}`` of every validation setting of
+    ``config``, scenario by scenario."""
     val = config.validation
     return {
-        robots: _episodes_program(
-            val.scenario, robots, config.kappa, config.network, config.env.action_scale
+        (setting_label(val.scenarios, scenario, robots), robots): _episodes_program(
+            scenario, robots, config.kappa, config.network, config.env.action_scale
         )
+        for scenario in val.scenarios
         for robots in val.robots
     }
 
 
 def _keys(config: TrainConfig, robots: int) -> jax.Array:
-    """The held-out episode keys of the ``robots``-robot validation setting."""
+    """The held-out episode keys of the ``robots``-robot validation settings (the same
+    in every scenario: each scenario draws its own layouts from them)."""
     val = config.validation
     return jax.random.split(jax.random.key(val.seed + robots), val.episodes)
 
@@ -119,5 +130,6 @@ def _summary(stats: Any) -> dict[str, float | None]:
 
 
 def validation_score(results: Results) -> float:
-    """Mean success rate over the validation settings (the best-checkpoint criterion)."""
+    """Mean success rate over the validation settings, every scenario and robot number
+    alike (the best-checkpoint and candidate-selection criterion)."""
     return float(np.mean([r["success_rate"] for r in results.values()]))
