@@ -241,8 +241,8 @@ class ValidationConfig:
         check_range("ValidationConfig", "episodes", self.episodes, 1, 10**6, integer=True)
         if not isinstance(self.scenario, str):
             raise ConfigError(
-                f"ValidationConfig.scenario must be one of {VALIDATION_SCENARIOS}, "
-                f"got {self.scenario!r}"
+                f"ValidationConfig.scenario = {self.scenario!r} must be a string: one of "
+                f"{VALIDATION_SCENARIOS}, or several of them comma-separated"
             )
         names = tuple(dict.fromkeys(part.strip() for part in self.scenario.split(",")))
         for name in names:

@@ -239,7 +239,7 @@ def validation_settings(curve: Sequence[Mapping[str, Any]]) -> list[int | str]:
         if isinstance(setting, int):
             return "", setting
         scenario, _, robots = setting.rpartition(" ")
-        return scenario, int(robots) if robots.isdigit() else 0
+        return scenario, int(robots)
 
     return sorted({n for point in curve for n in point["robots"]}, key=order)
 
