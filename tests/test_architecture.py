@@ -40,6 +40,7 @@ LAYERS = {
     "rvojax.evaluation": 6,
     "rvojax.export": 6,
     "rvojax.demo": 6,
+    "rvojax.torch_import": 6,
 }
 # Packages of one layer that must not depend on each other.
 SIBLINGS = [("rvojax.training", "rvojax.evaluation")]
