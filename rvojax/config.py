@@ -607,19 +607,21 @@ def gpu_config(**overrides: Any) -> TrainConfig:
 
 
 def scenes_config(**overrides: Any) -> TrainConfig:
-    """Fine-tune the shipped ``default`` policy on mixed scenes: 400 iterations of the
+    """Fine-tune the shipped ``default`` policy on mixed scenes: 800 iterations of the
     default's stage 3 (10-20 robots, its simulator settings and 16 environments) with
     30 % of the episodes from the random scenario, 15 % from the randomised corridor,
     15 % from the obstacle scene and the rest from the circle, 4 of the 16 environments
-    under the authors'-simulator rules and their ``mu = 1.0``, at a tenth of the
-    learning rate (annealed over the 400 iterations), validated on random episodes
+    under the authors'-simulator rules and their ``mu = 1.0``, at a twentieth of the
+    learning rate (annealed over the 800 iterations), validated on random episodes
     every 100 iterations. No candidate selection: there is one starting point.
     """
     base = default_config()
     stage = dataclasses.replace(
         base.stages[2],
-        iterations=400,
-        lr_scale=0.1,
+        # Half the rate for twice the samples of the first 400 x 0.1: every seed gained
+        # at 20 robots in circle and random, and validation no longer drifts down.
+        iterations=800,
+        lr_scale=0.05,
         random_fraction=0.3,
         corridor_fraction=0.15,
         obstacle_fraction=0.15,
