@@ -85,9 +85,32 @@ class _QueueBar:
 _WORKER_QUEUE: Any = None
 
 
+def _exit_with_parent() -> None:
+    """End this worker the moment its parent process ends.
+
+    A parent killed outright (SIGTERM, SIGKILL) runs no clean-up, and a pool worker only
+    notices at its next task: it would finish the current one, minutes of both cores
+    for results nobody reads. A daemon thread waits on the parent's sentinel instead.
+    """
+    import multiprocessing
+    import threading
+    from multiprocessing.connection import wait
+
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        wait([parent.sentinel])
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def _worker_init(queue: Any, cache_dir: str | None) -> None:
     global _WORKER_QUEUE
     _WORKER_QUEUE = queue
+    _exit_with_parent()
     if cache_dir is not None:
         enable_compilation_cache(Path(cache_dir))
 
