@@ -44,9 +44,9 @@ import numpy as np
 
 from rvojax.config import TrainConfig
 from rvojax.networks import NetworkConfig
+from rvojax.observation import NEIGHBOUR_DIM, PROPRIO_DIM
 from rvojax.policy import CheckpointError, save_policy
 
-PROPRIO = 6
 _STORAGE_DTYPES = {
     "FloatStorage": np.float32,
     "DoubleStorage": np.float64,
@@ -73,7 +73,7 @@ class _StorageType:
 
 
 def _rebuild_tensor(storage: np.ndarray, offset: int, size: tuple, stride: tuple, *_: Any):
-    if not size:
+    if not size:  # as_strided refuses an empty shape
         return np.array(storage[offset])
     view = np.lib.stride_tricks.as_strided(
         storage[offset:], shape=size, strides=[s * storage.itemsize for s in stride]
@@ -116,7 +116,7 @@ class _Unpickler(pickle.Unpickler):
 def _named_tensors(obj: Any, prefix: str = "") -> dict[str, np.ndarray]:
     """``name -> array`` of a state dict or of a pickled ``nn.Module``'s parameters."""
     if isinstance(obj, dict):
-        return {prefix + k: np.asarray(v) for k, v in obj.items() if isinstance(v, np.ndarray)}
+        return {prefix + k: v for k, v in obj.items() if isinstance(v, np.ndarray)}
     out: dict[str, np.ndarray] = {}
     for slot in ("_parameters", "_buffers"):
         for k, v in getattr(obj, slot, {}).items():
@@ -163,9 +163,9 @@ def authors_params(tensors: dict[str, np.ndarray]) -> dict[str, Any]:
     is refused)."""
     net = NetworkConfig.paper()
     h, width = net.gru_hidden, net.actor_hidden[0]
-    features = h + PROPRIO
+    features = h + PROPRIO_DIM
     # The authors' feature order is [proprio, gru]; rvojax's is [gru, proprio].
-    order = np.r_[PROPRIO:features, 0:PROPRIO]
+    order = np.r_[PROPRIO_DIM:features, 0:PROPRIO_DIM]
     for name, value in tensors.items():
         if name.startswith("v.rnn_reader."):
             shared = tensors.get("pi.rnn_reader." + name[len("v.rnn_reader.") :])
@@ -177,7 +177,7 @@ def authors_params(tensors: dict[str, np.ndarray]) -> dict[str, Any]:
             return _take(tensors, f"pi.rnn_reader.rnn_net.{kind}_l0{suffix}", shape)
 
         return {
-            "w_input": t("weight_ih", (3 * h, 8)).T,
+            "w_input": t("weight_ih", (3 * h, NEIGHBOUR_DIM)).T,
             "b_input": t("bias_ih", (3 * h,)),
             "w_hidden": t("weight_hh", (3 * h, h)).T,
             "b_hidden": t("bias_hh", (3 * h,)),

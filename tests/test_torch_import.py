@@ -19,7 +19,7 @@ import pytest
 
 from rvojax import torch_import as ti
 from rvojax.observation import Observation
-from rvojax.policy import CheckpointError, load_policy
+from rvojax.policy import CheckpointError, load_policy, policy_from_params
 
 H, F = 256, 262
 
@@ -130,7 +130,8 @@ def write_checkpoint(path, obj, torch) -> None:
 
 
 def test_reader_returns_a_state_dicts_tensors(tmp_path, fake_torch):
-    tensors = {"a.weight": np.arange(6, dtype=np.float32).reshape(2, 3), "b": np.float32([7])}
+    weight = np.arange(6, dtype=np.float32).reshape(2, 3)
+    tensors = {"a.weight": weight, "b": np.array(7, np.float32)}
     state = collections.OrderedDict(tensors)
     state["a.weight_t"] = tensors["a.weight"].T  # a non-contiguous view
     write_checkpoint(tmp_path / "m.pt", state, fake_torch)
@@ -138,6 +139,7 @@ def test_reader_returns_a_state_dicts_tensors(tmp_path, fake_torch):
     assert set(got) == {"a.weight", "b", "a.weight_t"}
     np.testing.assert_array_equal(got["a.weight"], tensors["a.weight"])
     np.testing.assert_array_equal(got["a.weight_t"], tensors["a.weight"].T)
+    assert got["b"].shape == () and got["b"] == 7  # a 0-d tensor
 
 
 def test_reader_walks_a_pickled_module_without_importing_its_classes(
@@ -184,8 +186,6 @@ def test_reader_names_the_file_it_cannot_read(tmp_path, content):
 
 def test_mapping_matches_the_authors_forward_pass(tmp_path):
     tensors = authors_tensors()
-    from rvojax.policy import policy_from_params
-
     policy = policy_from_params(ti.authors_config(), ti.authors_params(tensors))
     rng = np.random.default_rng(1)
     for count in (0, 1, 3, 5):
