@@ -7,7 +7,12 @@ the success rate, how many first contacts involved a robot that had already arri
 scene centre of the contacts, the two robots' speeds at contact, and what the moving
 robot saw of the robot it hit in its last observation before the contact: whether that
 robot was among its ``kappa`` fed neighbours, ranked most dangerous, and whether the
-velocity it had commanded lay inside that robot's cone (``r_e > 0``).
+velocity it had commanded lay inside that robot's cone (``r_e > 0``). For the episodes
+that ran out of time it classifies every robot still short of its goal by its last 100
+steps: *dithering* (it turned but moved less than 5 cm: a mean policy flipping its
+command between two directions on alternate steps while it turns in place), *standing*
+(neither moved nor turned) or *moving*, and counts those with a parked robot within
+1.2 m ahead toward the goal (within 45 degrees).
 
     python benchmarks/failure_analysis.py                          # default, circle, 20 robots
     python benchmarks/failure_analysis.py --policy orca --scenario random --robots 14
@@ -79,6 +84,40 @@ def first_contacts(
     return events
 
 
+def stalled_robots(
+    positions: np.ndarray,
+    heading: np.ndarray,
+    goal: np.ndarray,
+    timed_out: np.ndarray,
+    arrival_step: np.ndarray,
+    window: int = 100,
+) -> dict[str, int]:
+    """How the robots short of their goals at a timeout spent the last ``window`` steps.
+
+    Args:
+      positions: ``(E, T + 1, N, 2)`` positions (m), row ``t`` after ``t`` steps.
+      heading: ``(T, E, N)`` heading before step ``t`` (rad).
+      goal: ``(E, N, 2)`` goals (m).
+      timed_out: ``(E,)`` episodes that hit the step limit without a collision.
+      arrival_step: ``(E, N)`` arrival step (0: never arrived).
+    """
+    counts = dict(dithering=0, standing=0, moving=0, parked_robot_ahead=0)
+    for e in np.flatnonzero(timed_out):
+        p = positions[e]
+        for i in np.flatnonzero(arrival_step[e] == 0):
+            displacement = np.linalg.norm(p[-1, i] - p[-1 - window, i])
+            turned = np.ptp(np.unwrap(heading[-window:, e, i])) > 1e-3
+            kind = "moving" if displacement >= 0.05 else "dithering" if turned else "standing"
+            counts[kind] += 1
+            to_goal = goal[e, i] - p[-1, i]
+            rel = p[-1] - p[-1, i]
+            dist = np.linalg.norm(rel, axis=-1)
+            cos = rel @ to_goal / np.maximum(dist * np.linalg.norm(to_goal), 1e-9)
+            parked = arrival_step[e] > 0
+            counts["parked_robot_ahead"] += bool(np.any(parked & (dist < 1.2) & (cos > 0.7)))
+    return counts
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", default="default", help="as eval.py --policy (one name)")
@@ -115,7 +154,7 @@ def main() -> None:
         def seen(state):
             terms = env.neighbour_terms(state, params)
             rank = jnp.where(terms.valid, danger_rank(terms), terms.valid.shape[-1])
-            return rank[:, :n].astype(jnp.int16), terms.features[:, :n, 7]
+            return rank[:, :n].astype(jnp.int16), terms.features[:, :n, 7], state.heading
 
         def one_step(carry, t):
             obs, state = carry
@@ -127,10 +166,10 @@ def main() -> None:
             return (obs, new_state), jax.vmap(seen)(state)
 
         _, out = jax.lax.scan(one_step, (obs, state), jnp.arange(params.max_steps))
-        return out
+        return out, state.goal
 
     stats, positions = jax.device_get(jax.jit(run)(keys))
-    rank, inverse_time = jax.device_get(jax.jit(observed)(keys))
+    (rank, inverse_time, heading), goal = jax.device_get(jax.jit(observed)(keys))
     contact = 2 * scenario.body_radius + params.collision_margin
     events = first_contacts(
         np.asarray(positions),
@@ -141,6 +180,13 @@ def main() -> None:
         np.asarray(rank),
         np.asarray(inverse_time),
         policy.kappa,
+    )
+    stalled = stalled_robots(
+        np.asarray(positions),
+        np.asarray(heading),
+        np.asarray(goal),
+        np.asarray(~stats.success & ~stats.collision),
+        np.asarray(stats.arrival_step),
     )
     median = lambda key: float(np.median([e[key] for e in events])) if events else None
     print(
@@ -162,6 +208,8 @@ def main() -> None:
                 partner_fed=sum(e["partner_fed"] for e in events),
                 partner_ranked_first=sum(e["partner_first"] for e in events),
                 command_in_partner_cone=sum(e["command_in_cone"] for e in events),
+                timeout_episodes=int(np.sum(~stats.success & ~stats.collision)),
+                robots_short_at_timeout=stalled,
             )
         )
     )

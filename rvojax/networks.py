@@ -218,6 +218,12 @@ def param_count(params: Any) -> int:
     return sum(int(x.size) for x in jax.tree.leaves(params))
 
 
+def gaussian_sample(mean: Array, log_std: Array, key: Array) -> Array:
+    """``a ~ N(mean, exp(log_std)^2)`` per entry: ``(..., 2)`` (no squashing or clipping;
+    the environment bounds the command)."""
+    return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+
+
 def gaussian_log_prob(action: Array, mean: Array, log_std: Array) -> Array:
     """Log density of a diagonal Gaussian, summed over the action axis: ``(..., 2) -> (...)``."""
     z = (action - mean) * jnp.exp(-log_std)

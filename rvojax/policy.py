@@ -38,7 +38,7 @@ import numpy as np
 
 from rvojax.config import TrainConfig
 from rvojax.env import EnvParams, EnvState
-from rvojax.networks import ActorCritic, NetworkConfig, init_params
+from rvojax.networks import ActorCritic, NetworkConfig, gaussian_sample, init_params
 from rvojax.observation import Observation
 from rvojax.serialization import from_dict, to_dict
 from rvojax.validation import ConfigError
@@ -90,15 +90,25 @@ class PolicyController:
 
     ``params`` is an ordinary (possibly traced) pytree field, so a program compiled with
     one policy's parameters as an argument serves every policy of the same architecture.
+
+    ``sample``: act with a draw of the policy's Gaussian, ``mean + exp(log_std) N(0, 1)``
+    (what training acts with, :func:`rvojax.ppo.sample_action`), from ``key``, instead of
+    the deterministic mean. The paper's protocol acts with the mean; sampling is a probe
+    of how much the mean's own failure modes cost (``python eval.py --policy
+    NAME:sampled``).
     """
 
     act_fn: ActFn
     params: Any
     name: str = "policy"
+    sample: bool = False
 
     def __call__(self, key: Array, obs: Observation, state: EnvState, params: EnvParams) -> Array:
-        del key, state, params  # deterministic, observation only
-        return self.act_fn(self.params, obs)
+        del state, params  # observation only
+        mean = self.act_fn(self.params, obs)
+        if not self.sample:
+            return mean
+        return gaussian_sample(mean, self.params["params"]["log_std"], key)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

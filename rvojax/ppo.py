@@ -36,6 +36,7 @@ from rvojax.networks import (
     NetworkConfig,
     gaussian_entropy,
     gaussian_log_prob,
+    gaussian_sample,
     init_params,
     param_labels,
 )
@@ -287,7 +288,7 @@ def sample_action(
 ) -> tuple[Array, Array, Array]:
     """Sample ``a ~ N(mean, exp(log_std))``; returns ``(action, log_prob, value)``."""
     mean, log_std, value = network.apply(params, obs)
-    action = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    action = gaussian_sample(mean, log_std, key)
     return action, gaussian_log_prob(action, mean, log_std), value
 
 

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rvojax import EnvParams, Observation
+from rvojax import EnvParams, Observation, ppo
 from rvojax import policy as pol
 from rvojax.config import default_config, smoke_config
 from rvojax.networks import ActorCritic, NetworkConfig
@@ -95,6 +95,29 @@ def test_load_policy_acts_like_the_network(saved, params, obs):
     np.testing.assert_allclose(np.asarray(controller(None, obs, None, None)), got, atol=1e-6)
     assert policy.evaluation_params() == EnvParams.evaluation(action_scale=CONFIG.env.action_scale)
     assert policy.evaluation_params(max_steps=10).max_steps == 10
+
+
+def test_sampling_controller_draws_the_training_gaussian(saved, obs):
+    """``sample=True``: ``mean + exp(log_std) N(0, 1)`` from the key, the draw the trainer
+    acts with (:func:`rvojax.ppo.sample_action`); the mean controller ignores the key."""
+    tmp_path, _ = saved
+    policy = load_policy(tmp_path / "policy_dir")
+    mean = np.asarray(policy.act(obs))
+    sampler = PolicyController(policy.act_fn, policy.params, "s", sample=True)
+    key = jax.random.key(3)
+    got = np.asarray(jax.jit(sampler)(key, obs, None, None))
+    sigma = np.exp(np.asarray(policy.params["params"]["log_std"]))
+    want = mean + sigma * np.asarray(jax.random.normal(key, mean.shape))
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    network = ActorCritic(CONFIG.network)
+    trained, _, _ = ppo.sample_action(network, policy.params, obs, key)
+    np.testing.assert_allclose(got, np.asarray(trained), atol=1e-6)
+    assert np.abs(got - mean).max() > 1e-3  # log_std -1 on this network: sigma 0.37
+    other = np.asarray(jax.jit(sampler)(jax.random.key(4), obs, None, None))
+    assert np.abs(other - got).max() > 1e-3
+    np.testing.assert_array_equal(np.asarray(jax.jit(sampler)(key, obs, None, None)), got)
+    mean_controller = policy.controller
+    np.testing.assert_allclose(np.asarray(mean_controller(key, obs, None, None)), mean, atol=1e-6)
 
 
 def test_inference_fn_is_pure_and_shared_per_architecture(params, obs):

@@ -24,6 +24,9 @@ from rvojax.serialization import to_dict
 from rvojax.validation import ConfigError
 
 BUILTIN_POLICIES = ("desired", "orca", "nh-orca")
+# Suffix of a network policy's name that makes it act with draws of its Gaussian instead
+# of the mean (PolicyController.sample).
+SAMPLED_SUFFIX = ":sampled"
 # Episodes stepped together. XLA on this CPU runs these programs on one core and gets
 # the same time per environment step from 1 to 100 episodes in a batch, so small groups
 # win by stopping when their own episodes end instead of the slowest of all (measured
@@ -105,32 +108,50 @@ def _builtin(name: str, controller: Controller, description: str) -> EvalPolicy:
 
 def resolve_policy(name: str) -> EvalPolicy:
     """``desired``, ``orca``, ``nh-orca``, or a shipped policy name / policy path
-    (anything :func:`rvojax.policy.load_policy` reads).
+    (anything :func:`rvojax.policy.load_policy` reads); a network policy's name followed
+    by ``:sampled`` acts with draws of its Gaussian (its trained ``log_std``, keyed by the
+    episode seeds, so as reproducible as the mean) instead of the mean.
 
     Raises:
-      EvaluationError: unknown name, or a missing, corrupt or incompatible policy file.
+      EvaluationError: unknown name, a missing, corrupt or incompatible policy file, or
+        ``:sampled`` on a baseline.
     """
     name = name.strip()
     if not name:
         raise EvaluationError("empty policy name")
+    sampled = name.endswith(SAMPLED_SUFFIX)
+    base = name.removesuffix(SAMPLED_SUFFIX) if sampled else name
+    if sampled and (not base or base in BUILTIN_POLICIES):
+        raise EvaluationError(
+            f"policy {name!r}: {SAMPLED_SUFFIX} needs a network policy (a shipped name or a "
+            f"policy path), not {base or 'nothing'!r}: the baselines have no action distribution"
+        )
+    if sampled:
+        return _network(base, name, sample=True)
     if name == "desired":
         return _builtin(name, DesiredVelocityController(), "naive desired-velocity controller")
     if name == "orca":
         return _builtin(name, OrcaController(), "ORCA (RVO2 2.0.3 algorithm, holonomic)")
     if name == "nh-orca":
         return _builtin(name, NHOrcaController(), "NH-ORCA (ORCA with differential-drive bound)")
-    policy = _load_network(name)
+    return _network(name, name, sample=False)
+
+
+def _network(path: str, name: str, sample: bool) -> EvalPolicy:
+    """The network policy at ``path`` (a shipped name or a path), reported as ``name``."""
+    policy = _load_network(path)
     config = policy.config
+    actions = ", actions sampled from its Gaussian" if sample else ""
     return EvalPolicy(
         name=name,
         kind="network",
         env_params=policy.evaluation_params(),
         kappa=config.kappa,
         params=policy.params,
-        make_controller=lambda p: PolicyController(policy.act_fn, p, name),
-        program_key=("network", config_key(config.network)),
-        description=f"RL-RVO policy {name} (trained config {config.name!r}, "
-        f"mu = {config.env.action_scale})",
+        make_controller=lambda p: PolicyController(policy.act_fn, p, name, sample),
+        program_key=("network", config_key(config.network), sample),
+        description=f"RL-RVO policy {path} (trained config {config.name!r}, "
+        f"mu = {config.env.action_scale}{actions})",
         chunk_size=NETWORK_CHUNK,
     )
 
@@ -164,9 +185,13 @@ def config_key(config: Any) -> str:
 
 
 def policy_label(name: str) -> str:
-    """A directory-safe short label of a policy name or path."""
-    path = Path(name)
-    base = path.parent.name if path.name == "policy.npz" else path.name
-    if base in ("best", "final") and path.parent.name:
-        base = f"{path.parent.name}-{base}"
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", base or "policy")
+    """A directory-safe short label of a policy name or path (``-sampled`` for a
+    ``:sampled`` one)."""
+    sampled = name.endswith(SAMPLED_SUFFIX)
+    path = Path(name.removesuffix(SAMPLED_SUFFIX))
+    directory = path.parent if path.name == "policy.npz" else path
+    base = directory.name
+    if base in ("best", "final") and directory.parent.name:
+        base = f"{directory.parent.name}-{base}"
+    label = re.sub(r"[^A-Za-z0-9._-]+", "_", base or "policy")
+    return f"{label}-sampled" if sampled else label

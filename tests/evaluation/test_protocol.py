@@ -63,6 +63,9 @@ def test_parse_and_label():
     assert policy_label("some/dir/policy.npz") == "dir"
     assert policy_label("orca") == "orca"
     assert policy_label("we ird/na:me") == "na_me"
+    assert policy_label("runs/abc/best/policy.npz") == "abc-best"
+    assert policy_label("runs/abc/best/policy.npz:sampled") == "abc-best-sampled"
+    assert policy_label("scenes:sampled") == "scenes-sampled"
 
 
 def test_episode_keys_are_per_setting_and_keep_the_first_episodes():

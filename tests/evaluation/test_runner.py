@@ -121,3 +121,20 @@ def test_evaluate_checks_its_arguments_before_any_work():
             evaluate(["desired"], **{"scenarios": ["circle"], "robots": [3], **kwargs})
     with pytest.raises(EvaluationError, match="no policy"):
         evaluate([], ["circle"], [3])
+
+
+def test_sampled_actions_are_reproducible_and_differ_from_the_mean():
+    """``NAME:sampled`` acts with draws of the policy's Gaussian keyed by the episode
+    seeds: the same table twice, another than the mean's; baselines refuse it."""
+    mean, sampled = resolve_policy("default"), resolve_policy("default:sampled")
+    assert sampled.name == "default:sampled" and sampled.kind == "network"
+    assert sampled.program_key != mean.program_key  # separate compiled programs
+    assert "sampled" in sampled.description and "sampled" not in mean.description
+    scenario = straight_pair()
+    runs = [Evaluator(p, 4, seed=0).run("custom", scenario, 2) for p in (mean, sampled, sampled)]
+    strip = lambda r: {k: v for k, v in r.to_json().items() if k not in TIMING_KEYS | {"policy"}}
+    assert strip(runs[1]) == strip(runs[2])
+    assert runs[1].avg_speed_mean != runs[0].avg_speed_mean
+    for bad in ("orca:sampled", ":sampled", "nh-orca:sampled"):
+        with pytest.raises(EvaluationError, match="sampled"):
+            resolve_policy(bad)
