@@ -101,21 +101,24 @@ def stalled_robots(
       timed_out: ``(E,)`` episodes that hit the step limit without a collision.
       arrival_step: ``(E, N)`` arrival step (0: never arrived).
     """
-    counts = dict(dithering=0, standing=0, moving=0, parked_robot_ahead=0)
-    for e in np.flatnonzero(timed_out):
-        p = positions[e]
-        for i in np.flatnonzero(arrival_step[e] == 0):
-            displacement = np.linalg.norm(p[-1, i] - p[-1 - window, i])
-            turned = np.ptp(np.unwrap(heading[-window:, e, i])) > 1e-3
-            kind = "moving" if displacement >= 0.05 else "dithering" if turned else "standing"
-            counts[kind] += 1
-            to_goal = goal[e, i] - p[-1, i]
-            rel = p[-1] - p[-1, i]
-            dist = np.linalg.norm(rel, axis=-1)
-            cos = rel @ to_goal / np.maximum(dist * np.linalg.norm(to_goal), 1e-9)
-            parked = arrival_step[e] > 0
-            counts["parked_robot_ahead"] += bool(np.any(parked & (dist < 1.2) & (cos > 0.7)))
-    return counts
+    short = timed_out[:, None] & (arrival_step == 0)  # (E, N)
+    final = positions[:, -1]  # (E, N, 2)
+    moved = np.linalg.norm(final - positions[:, -1 - window], axis=-1) >= 0.05
+    turned = np.ptp(np.unwrap(heading[-window:], axis=0), axis=0) > 1e-3
+    # Parked robots within 1.2 m and 45 degrees of the line to each robot's goal.
+    rel = final[:, None] - final[:, :, None]  # (E, N, N, 2): robot j seen from robot i
+    dist = np.linalg.norm(rel, axis=-1)
+    to_goal = goal - final
+    along = np.einsum("eijk,eik->eij", rel, to_goal)
+    cos = along / np.maximum(dist * np.linalg.norm(to_goal, axis=-1)[..., None], 1e-9)
+    parked = (arrival_step > 0)[:, None, :]
+    ahead = np.any(parked & (dist < 1.2) & (cos > 0.7), axis=-1)
+    return dict(
+        dithering=int(np.sum(short & ~moved & turned)),
+        standing=int(np.sum(short & ~moved & ~turned)),
+        moving=int(np.sum(short & moved)),
+        parked_robot_ahead=int(np.sum(short & ahead)),
+    )
 
 
 def main() -> None:
@@ -181,11 +184,12 @@ def main() -> None:
         np.asarray(inverse_time),
         policy.kappa,
     )
+    timed_out = np.asarray(~stats.success & ~stats.collision)
     stalled = stalled_robots(
         np.asarray(positions),
         np.asarray(heading),
         np.asarray(goal),
-        np.asarray(~stats.success & ~stats.collision),
+        timed_out,
         np.asarray(stats.arrival_step),
     )
     median = lambda key: float(np.median([e[key] for e in events])) if events else None
@@ -208,7 +212,7 @@ def main() -> None:
                 partner_fed=sum(e["partner_fed"] for e in events),
                 partner_ranked_first=sum(e["partner_first"] for e in events),
                 command_in_partner_cone=sum(e["command_in_cone"] for e in events),
-                timeout_episodes=int(np.sum(~stats.success & ~stats.collision)),
+                timeout_episodes=int(np.sum(timed_out)),
                 robots_short_at_timeout=stalled,
             )
         )

@@ -106,6 +106,12 @@ def _builtin(name: str, controller: Controller, description: str) -> EvalPolicy:
     )
 
 
+def split_sampled(name: str) -> tuple[str, bool]:
+    """``(name without its :sampled suffix, whether it had one)``."""
+    base = name.removesuffix(SAMPLED_SUFFIX)
+    return base, base != name
+
+
 def resolve_policy(name: str) -> EvalPolicy:
     """``desired``, ``orca``, ``nh-orca``, or a shipped policy name / policy path
     (anything :func:`rvojax.policy.load_policy` reads); a network policy's name followed
@@ -119,14 +125,14 @@ def resolve_policy(name: str) -> EvalPolicy:
     name = name.strip()
     if not name:
         raise EvaluationError("empty policy name")
-    sampled = name.endswith(SAMPLED_SUFFIX)
-    base = name.removesuffix(SAMPLED_SUFFIX) if sampled else name
-    if sampled and (not base or base in BUILTIN_POLICIES):
-        raise EvaluationError(
-            f"policy {name!r}: {SAMPLED_SUFFIX} needs a network policy (a shipped name or a "
-            f"policy path), not {base or 'nothing'!r}: the baselines have no action distribution"
-        )
+    base, sampled = split_sampled(name)
     if sampled:
+        if not base or base in BUILTIN_POLICIES:
+            raise EvaluationError(
+                f"policy {name!r}: {SAMPLED_SUFFIX} needs a network policy (a shipped name or "
+                f"a policy path), not {base or 'nothing'!r}: the baselines have no action "
+                "distribution"
+            )
         return _network(base, name, sample=True)
     if name == "desired":
         return _builtin(name, DesiredVelocityController(), "naive desired-velocity controller")
@@ -187,8 +193,8 @@ def config_key(config: Any) -> str:
 def policy_label(name: str) -> str:
     """A directory-safe short label of a policy name or path (``-sampled`` for a
     ``:sampled`` one)."""
-    sampled = name.endswith(SAMPLED_SUFFIX)
-    path = Path(name.removesuffix(SAMPLED_SUFFIX))
+    base, sampled = split_sampled(name)
+    path = Path(base)
     directory = path.parent if path.name == "policy.npz" else path
     base = directory.name
     if base in ("best", "final") and directory.parent.name:
