@@ -77,9 +77,11 @@ class _QueueBar:
 
     def __init__(self, queue: Any) -> None:
         self.queue = queue
+        self.sent = 0
 
     def update(self) -> None:
         self.queue.put(1)
+        self.sent += 1
 
 
 _WORKER_QUEUE: Any = None
@@ -115,9 +117,12 @@ def _worker_init(queue: Any, cache_dir: str | None) -> None:
         enable_compilation_cache(Path(cache_dir))
 
 
-def _worker_call(task: Callable[..., list], args: tuple) -> list:
-    """``task(*args, bar)`` in a worker, ``bar`` reporting each setting to the parent."""
-    return task(*args, _QueueBar(_WORKER_QUEUE))
+def _worker_call(task: Callable[..., list], args: tuple) -> tuple[int, list]:
+    """``task(*args, bar)`` in a worker, ``bar`` reporting each setting to the parent;
+    returns ``(messages sent, result)``."""
+    bar = _QueueBar(_WORKER_QUEUE)
+    result = task(*args, bar)
+    return bar.sent, result
 
 
 def run_in_workers(
@@ -152,20 +157,28 @@ def run_in_workers(
     ) as pool:
         futures = [pool.submit(_worker_call, task, job) for job in jobs]
         pending = set(futures)
+        received = 0
         while True:
             _, pending = wait(pending, timeout=0.2)
             try:
                 while True:
                     messages.get_nowait()
                     bar.update()
+                    received += 1
             except queue_module.Empty:
                 pass
             if not pending:
                 break
         try:
-            return [r for f in futures for r in f.result()]
+            outputs = [f.result() for f in futures]
         except BrokenProcessPool as error:
             raise EvaluationError(
                 f"a worker process died ({error}); rerun with --workers 1 (a script calling "
                 "evaluate(workers=...) needs an `if __name__ == '__main__':` guard)"
             ) from error
+        # A worker's last messages can still be in its queue's feeder thread when its
+        # result arrives: wait for as many as the workers say they sent.
+        for _ in range(sum(sent for sent, _ in outputs) - received):
+            messages.get(timeout=60)
+            bar.update()
+        return [r for _, result in outputs for r in result]
