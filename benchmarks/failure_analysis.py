@@ -12,7 +12,10 @@ that ran out of time it classifies every robot still short of its goal by its la
 steps: *dithering* (it turned but moved less than 5 cm: a mean policy flipping its
 command between two directions on alternate steps while it turns in place), *standing*
 (neither moved nor turned) or *moving*, and counts those with a parked robot within
-1.2 m ahead toward the goal (within 45 degrees).
+1.2 m ahead toward the goal (within 45 degrees), the stalled ones (dithering or standing)
+with two or more parked robots within 1.2 m, their median distance to the nearest
+parked robot, and the mean reward per step over that window of the stalled and of the
+moving ones.
 
     python benchmarks/failure_analysis.py                          # default, circle, 20 robots
     python benchmarks/failure_analysis.py --policy orca --scenario random --robots 14
@@ -90,8 +93,9 @@ def stalled_robots(
     goal: np.ndarray,
     timed_out: np.ndarray,
     arrival_step: np.ndarray,
+    reward: np.ndarray,
     window: int = 100,
-) -> dict[str, int]:
+) -> dict[str, int | float | None]:
     """How the robots short of their goals at a timeout spent the last ``window`` steps.
 
     Args:
@@ -100,6 +104,7 @@ def stalled_robots(
       goal: ``(E, N, 2)`` goals (m).
       timed_out: ``(E,)`` episodes that hit the step limit without a collision.
       arrival_step: ``(E, N)`` arrival step (0: never arrived).
+      reward: ``(T, E, N)`` reward of step ``t``.
     """
     short = timed_out[:, None] & (arrival_step == 0)  # (E, N)
     final = positions[:, -1]  # (E, N, 2)
@@ -113,11 +118,25 @@ def stalled_robots(
     cos = along / np.maximum(dist * np.linalg.norm(to_goal, axis=-1)[..., None], 1e-9)
     parked = (arrival_step > 0)[:, None, :]
     ahead = np.any(parked & (dist < 1.2) & (cos > 0.7), axis=-1)
+    # The protocol's cones grow each parked robot by the ego's 0.2 m margin (0.6 m from
+    # its centre): between two parked robots less than 1.2 m apart no way through is
+    # cone-free, though the bodies alone leave room from 0.8 m.
+    near = np.sum(parked & (dist < 1.2), axis=-1)
+    nearest = np.where(parked, dist, np.inf).min(axis=-1)
+    stalled = short & ~moved
+    per_step = reward[-window:].mean(axis=0)  # (E, N)
+    mean_of = lambda m: round(float(per_step[m].mean()), 3) if np.any(m) else None
     return dict(
         dithering=int(np.sum(short & ~moved & turned)),
         standing=int(np.sum(short & ~moved & ~turned)),
         moving=int(np.sum(short & moved)),
         parked_robot_ahead=int(np.sum(short & ahead)),
+        stalled_beside_two_parked=int(np.sum(stalled & (near >= 2))),
+        stalled_median_nearest_parked_m=(
+            round(float(np.median(nearest[stalled])), 2) if np.any(stalled) else None
+        ),
+        stalled_reward_per_step=mean_of(stalled),
+        moving_reward_per_step=mean_of(short & moved),
     )
 
 
@@ -163,16 +182,16 @@ def main() -> None:
             obs, state = carry
             step_keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(act_keys)
             action = jax.vmap(controller, in_axes=(0, 0, 0, None))(step_keys, obs, state, params)
-            obs, new_state, *_ = jax.vmap(env.step_env, in_axes=(0, 0, 0, None))(
+            obs, new_state, reward, *_ = jax.vmap(env.step_env, in_axes=(0, 0, 0, None))(
                 step_keys, state, action, params
             )
-            return (obs, new_state), jax.vmap(seen)(state)
+            return (obs, new_state), (*jax.vmap(seen)(state), reward)
 
         _, out = jax.lax.scan(one_step, (obs, state), jnp.arange(params.max_steps))
         return out, state.goal
 
     stats, positions = jax.device_get(jax.jit(run)(keys))
-    (rank, inverse_time, heading), goal = jax.device_get(jax.jit(observed)(keys))
+    (rank, inverse_time, heading, reward), goal = jax.device_get(jax.jit(observed)(keys))
     contact = 2 * scenario.body_radius + params.collision_margin
     events = first_contacts(
         np.asarray(positions),
@@ -191,6 +210,7 @@ def main() -> None:
         np.asarray(goal),
         timed_out,
         np.asarray(stats.arrival_step),
+        np.asarray(reward),
     )
     median = lambda key: float(np.median([e[key] for e in events])) if events else None
     print(
