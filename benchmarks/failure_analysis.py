@@ -87,6 +87,10 @@ def first_contacts(
     return events
 
 
+# "Near" a robot: within this distance of its centre (m).
+NEAR_M = 1.2
+
+
 def stalled_robots(
     positions: np.ndarray,
     heading: np.ndarray,
@@ -117,26 +121,28 @@ def stalled_robots(
     along = np.einsum("eijk,eik->eij", rel, to_goal)
     cos = along / np.maximum(dist * np.linalg.norm(to_goal, axis=-1)[..., None], 1e-9)
     parked = (arrival_step > 0)[:, None, :]
-    ahead = np.any(parked & (dist < 1.2) & (cos > 0.7), axis=-1)
+    parked_near = parked & (dist < NEAR_M)
+    ahead = np.any(parked_near & (cos > 0.7), axis=-1)
     # The protocol's cones grow each parked robot by the ego's 0.2 m margin (0.6 m from
     # its centre): between two parked robots less than 1.2 m apart no way through is
     # cone-free, though the bodies alone leave room from 0.8 m.
-    near = np.sum(parked & (dist < 1.2), axis=-1)
+    beside_two = np.sum(parked_near, axis=-1) >= 2
     nearest = np.where(parked, dist, np.inf).min(axis=-1)
-    stalled = short & ~moved
     per_step = reward[-window:].mean(axis=0)  # (E, N)
-    mean_of = lambda m: round(float(per_step[m].mean()), 3) if np.any(m) else None
+    stalled = short & ~moved
+
+    def over(values: np.ndarray, mask: np.ndarray, stat, digits: int) -> float | None:
+        return round(float(stat(values[mask])), digits) if np.any(mask) else None
+
     return dict(
-        dithering=int(np.sum(short & ~moved & turned)),
-        standing=int(np.sum(short & ~moved & ~turned)),
+        dithering=int(np.sum(stalled & turned)),
+        standing=int(np.sum(stalled & ~turned)),
         moving=int(np.sum(short & moved)),
         parked_robot_ahead=int(np.sum(short & ahead)),
-        stalled_beside_two_parked=int(np.sum(stalled & (near >= 2))),
-        stalled_median_nearest_parked_m=(
-            round(float(np.median(nearest[stalled])), 2) if np.any(stalled) else None
-        ),
-        stalled_reward_per_step=mean_of(stalled),
-        moving_reward_per_step=mean_of(short & moved),
+        stalled_beside_two_parked=int(np.sum(stalled & beside_two)),
+        stalled_median_nearest_parked_m=over(nearest, stalled, np.median, 2),
+        stalled_reward_per_step=over(per_step, stalled, np.mean, 3),
+        moving_reward_per_step=over(per_step, short & moved, np.mean, 3),
     )
 
 
