@@ -21,6 +21,7 @@ import gc
 import logging
 import os
 import sys
+import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -264,12 +265,15 @@ def _drop_failed_reads() -> None:
 
     Orbax reads arrays in coroutines; when one read fails, the others are abandoned
     unawaited and raise again whenever they are garbage collected ("Exception ignored
-    in: <coroutine ...>" on stderr, later, in whatever code runs then). Called once the
-    failure's traceback (which holds them) is gone, so they go now, with their noise."""
+    in: <coroutine ...>" on stderr, or a "coroutine ... was never awaited" warning, later,
+    in whatever code runs then). Called once the failure's traceback (which holds them)
+    is gone, so they go now, with their noise."""
     hook = sys.unraisablehook
     sys.unraisablehook = lambda unraisable: None
     try:
-        gc.collect()
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", "coroutine .* was never awaited", RuntimeWarning)
+            gc.collect()
     finally:
         sys.unraisablehook = hook
 

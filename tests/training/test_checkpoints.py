@@ -5,6 +5,7 @@ files, the fallback past damaged checkpoints, write failures, quiet orbax logs."
 from __future__ import annotations
 
 import errno
+import gc
 import logging
 import os
 
@@ -243,3 +244,26 @@ def test_orbax_warnings_are_silenced(tmp_path, runners, caplog):
         latest_checkpoint_step(directory)
     assert not [r for r in caplog.records if r.levelno >= logging.WARNING], caplog.text
     assert logging.getLogger("absl").level == level
+
+
+async def _read():
+    pass
+
+
+def test_dropped_reads_are_collected_quietly(recwarn):
+    """What a failed orbax read abandons (unawaited coroutines in a reference cycle) goes
+    at once and without a "never awaited" warning in whatever code runs next."""
+
+    class Pending:
+        pass
+
+    gc.disable()  # the cycle must survive until the collection under test
+    try:
+        pending = Pending()
+        pending.cycle, pending.read = pending, _read()
+        del pending
+        checkpoint._drop_failed_reads()
+    finally:
+        gc.enable()
+    assert not [w for w in recwarn if "never awaited" in str(w.message)]
+    assert not [o for o in gc.get_objects() if isinstance(o, Pending)]
