@@ -15,9 +15,13 @@ One environment has ``N`` robot slots (an axis of every array, with an active ma
 Episode rules (docs/method.md sections 1-4): a robot *terminates* the step it reaches its goal or
 collides, then stops and stays as a static obstacle. The episode ends when no robot is
 moving, at the first collision when ``reset_on_collision``, or after ``max_steps``; the
-robots still moving then are *truncated* (their return should be bootstrapped). ``step``
-resets finished episodes automatically and puts the pre-reset observation in
-``info["final_observation"]``; ``step_env`` never resets.
+robots still moving then are *truncated* (their return should be bootstrapped). With
+``EnvParams.respawn`` (the authors' training episodes) a robot that collides or runs out
+of its own ``max_steps`` goes back to its start instead and the episode goes on until
+every robot has arrived at once or ``respawn_horizon`` steps; a robot cut off by its own
+limit is truncated. ``step`` resets finished episodes automatically; ``step_env`` never
+resets an episode. Both put the observation before any reset or respawn in
+``info["final_observation"]``.
 
 A non-finite action of a moving robot is never rewarded: it is an error in checked mode
 (``NavigationEnv(..., check_actions=True)``) and otherwise a zero command with no reward
@@ -100,6 +104,17 @@ class EnvParams:
         observations and collision checks) instead of staying as static obstacles. With
         ``reset_on_collision=False`` this gives each robot its own episode, unaffected by
         other robots' crashes (an rvojax training option; the authors reset instead).
+      respawn: the authors' training episodes (``multi_ppo.py``: ``env.reset_one(i)``):
+        a robot that collides, or whose own ``max_steps`` have run out (one parked at its
+        goal included), goes back to its start, at rest, while the others go on, so
+        robots meet others at every stage of their routes and keep meeting the parked
+        ones. A robot due back whose start is blocked (another robot's body closer than
+        the two radii plus ``safety_margin + collision_margin``) waits outside the world
+        (:attr:`EnvState.active` false) until the start is clear. The episode then ends
+        when every robot of the layout has arrived at once, or after
+        ``respawn_horizon`` steps. Needs ``reset_on_collision=False``.
+      respawn_horizon: the step limit of an episode with ``respawn`` (the authors' 450
+        steps per robot per PPO epoch, after which they reset every robot).
       disc_horizon: expected collision times at or beyond this count as none, for discs
         and robots (s).
       segment_horizon: the same for line segments (s).
@@ -145,6 +160,8 @@ class EnvParams:
     max_steps: int = 150
     reset_on_collision: bool = True
     remove_collided: bool = False
+    respawn: bool = False
+    respawn_horizon: int = 450
     disc_horizon: float = 5.0
     segment_horizon: float = 1.0
     inverse_time_offset: float = 0.2
@@ -177,13 +194,20 @@ class EnvParams:
             check_range(o, name, getattr(self, name), 0.0, 1e4, low_open=True)
         check_range(o, "heading_deadband", self.heading_deadband, 0.0, 3.14159266)
         check_range(o, "max_steps", self.max_steps, 1, 10**7, integer=True)
-        for name in ("reset_on_collision", "remove_collided", *AUTHORS_RULES):
+        check_range(o, "respawn_horizon", self.respawn_horizon, 1, 10**7, integer=True)
+        for name in ("reset_on_collision", "remove_collided", "respawn", *AUTHORS_RULES):
             value = getattr(self, name)
             # Arrays and tracers are rebuilt leaves inside transformations: not checked.
             if isinstance(value, (str, int, float, np.number)) and not isinstance(
                 value, (bool, np.bool_)
             ):
                 raise ConfigError(f"EnvParams.{name} must be true or false, got {value!r}")
+        if rules.is_static(self.respawn) and rules.is_static(self.reset_on_collision):
+            if self.respawn and self.reset_on_collision:
+                raise ConfigError(
+                    "EnvParams.respawn needs reset_on_collision=False (a collision would "
+                    "end the episode before the robot could go back to its start)"
+                )
 
     @classmethod
     def train(cls, **overrides: Any) -> EnvParams:
@@ -239,6 +263,11 @@ class EnvState:
       collided: ``(N,)`` bool robots that collided this episode.
       segment, segment_mask, disc_position, disc_radius, disc_mask: static obstacles.
       step: ``()`` int32 steps taken in this episode.
+      start: ``(N, 2)`` where each robot (re)spawns (m): the layout's starts.
+      start_heading: ``(N,)`` its heading there (rad).
+      slot: ``(N,)`` bool the layout's robots; ``active`` is ``slot`` less the robots
+        waiting to respawn (:attr:`EnvParams.respawn`), so always ``slot`` without it.
+      robot_step: ``(N,)`` int32 steps since each robot (re)spawned.
     """
 
     position: Array
@@ -256,6 +285,10 @@ class EnvState:
     disc_radius: Array
     disc_mask: Array
     step: Array
+    start: Array
+    start_heading: Array
+    slot: Array
+    robot_step: Array
 
     @property
     def stopped(self) -> Array:
@@ -412,6 +445,49 @@ def _events(
     return collided_now, acting & reached & ~collided_now, hit_now
 
 
+def _episode_end(state: EnvState, collided_now: Array, params: EnvParams) -> tuple[Array, Array]:
+    """``(episode_done (), due (N,))`` after a step that led to ``state``: whether the
+    episode ends, and (with ``params.respawn``) the robots due back at their start: those
+    that collided this step or whose own ``max_steps`` ran out."""
+    plain = (
+        ~jnp.any(state.moving)
+        | (params.reset_on_collision & jnp.any(collided_now))
+        | (state.step >= params.max_steps)
+    )
+    if rules.is_static(params.respawn) and not params.respawn:
+        return plain, jnp.zeros_like(collided_now)
+    everyone_home = ~jnp.any(state.slot & ~state.arrived)
+    with_respawn = everyone_home | (state.step >= params.respawn_horizon)
+    ran_out = state.robot_step >= params.max_steps
+    due = params.respawn & state.active & (collided_now | ran_out) & ~with_respawn
+    return jnp.where(params.respawn, with_respawn, plain), due
+
+
+def _respawn(state: EnvState, due: Array, params: EnvParams) -> EnvState:
+    """``state`` with the ``due`` robots (``(N,)`` bool) and those already waiting sent
+    back to their starts, at rest, where the start is clear of every other robot's body
+    by ``safety_margin + collision_margin``; the others wait outside the world (inactive)."""
+    waiting = params.respawn & ((state.slot & ~state.active) | due)
+    bodies = state.present(params) & ~due
+    gap = geo.norm(state.start[:, None, :] - state.position[None, :, :]) - (
+        state.radius[:, None] + state.radius[None, :]
+    )
+    clearance = params.safety_margin + params.collision_margin
+    blocked = jnp.any(bodies[None, :] & (gap <= clearance), axis=1)
+    back = waiting & ~blocked
+    back_xy = back[:, None]
+    return state.replace(
+        position=jnp.where(back_xy, state.start, state.position),
+        heading=jnp.where(back, state.start_heading, state.heading),
+        velocity=jnp.where(back_xy, 0.0, state.velocity),
+        command=jnp.where(back_xy, 0.0, state.command),
+        active=jnp.where(waiting, back, state.active),
+        arrived=state.arrived & ~waiting,
+        collided=state.collided & ~waiting,
+        robot_step=jnp.where(waiting, 0, state.robot_step),
+    )
+
+
 class NavigationEnv:
     """Functional multi-robot navigation environment over a scenario generator.
 
@@ -500,6 +576,10 @@ class NavigationEnv:
             disc_radius=layout.disc_radius,
             disc_mask=layout.disc_mask,
             step=jnp.zeros((), jnp.int32),
+            start=layout.start,
+            start_heading=geo.wrap_angle(layout.heading),
+            slot=layout.active,
+            robot_step=jnp.zeros(n, jnp.int32),
         )
         return self.observe(state, params), state
 
@@ -526,8 +606,10 @@ class NavigationEnv:
           each collision of this step hit: an index into :data:`HIT_KINDS`), ``acting``
           (the robots whose reward is a learning sample), ``speed`` (each robot's forward
           speed during this step, m/s; robots that stop this step end it with zero
-          velocity) and scalars ``episode_done``,
-          ``episode_success`` and ``episode_length``.
+          velocity), ``respawned`` (``(N,)``, the robots sent back to their start this
+          step under ``params.respawn``), ``final_observation`` (the observation before
+          the respawns, for bootstrapping the truncated robots) and scalars
+          ``episode_done``, ``episode_success`` and ``episode_length``.
         """
         del key
         acting = state.moving
@@ -556,6 +638,7 @@ class NavigationEnv:
             velocity=jnp.where(stopped_now[:, None], 0.0, moved.velocity),
             arrived=state.arrived | arrived_now,
             collided=state.collided | collided_now,
+            robot_step=jnp.where(state.active, state.robot_step + 1, 0),
         )
         reward = rvo_reward(
             judged, v_des, min_collision_time, arrived_now, collided_now, params.reward, finite
@@ -563,14 +646,12 @@ class NavigationEnv:
         reward = jnp.where(acting, reward, 0.0)
 
         still_moving = new_state.moving
-        episode_done = (
-            ~jnp.any(still_moving)
-            | (params.reset_on_collision & jnp.any(collided_now))
-            | (new_state.step >= params.max_steps)
-        )
+        episode_done, due = _episode_end(new_state, collided_now, params)
         terminated = arrived_now | collided_now
-        truncated = still_moving & episode_done
-        success = jnp.all(new_state.arrived | ~new_state.active) & ~jnp.any(new_state.collided)
+        # A robot whose own episode ran out while moving is cut off like one at the
+        # episode's end: its return is bootstrapped from the observation before respawn.
+        truncated = still_moving & (episode_done | due)
+        success = jnp.all(new_state.arrived | ~new_state.slot) & ~jnp.any(new_state.collided)
         info = {
             "speed": jnp.where(acting, linear, 0.0),
             "arrived": new_state.arrived,
@@ -583,7 +664,13 @@ class NavigationEnv:
             "episode_success": episode_done & success,
             "episode_length": new_state.step,
         }
-        return self.observe(new_state, params), new_state, reward, terminated, truncated, info
+        obs = self.observe(new_state, params)
+        info["final_observation"] = obs
+        info["respawned"] = due
+        if not (rules.is_static(params.respawn) and not params.respawn):
+            new_state = _respawn(new_state, due, params)
+            obs = self.observe(new_state, params)
+        return obs, new_state, reward, terminated, truncated, info
 
     def step(
         self, key: Array, state: EnvState, action: Array, params: EnvParams
@@ -602,7 +689,6 @@ class NavigationEnv:
         done = info["episode_done"]
         next_state = jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_state, new_state)
         next_obs = jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_obs, obs)
-        info = {**info, "final_observation": obs}
         return next_obs, next_state, reward, terminated, truncated, info
 
     def step_batch(
@@ -660,7 +746,6 @@ class NavigationEnv:
 
         next_state = jax.tree.map(pick, reset_state, new_state)
         next_obs = jax.tree.map(pick, reset_obs, obs)
-        info = {**info, "final_observation": obs}
         return next_obs, next_state, reward, terminated, truncated, info
 
 

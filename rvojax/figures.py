@@ -112,6 +112,10 @@ def scene_state(
         disc_radius=f32(layout.discs[:, 2]),
         disc_mask=jnp.ones(m, bool),
         step=jnp.zeros((), jnp.int32),
+        start=f32(layout.start),
+        start_heading=f32(np.angle(np.exp(1j * layout.heading))),
+        slot=jnp.ones(n, bool),
+        robot_step=jnp.zeros(n, jnp.int32),
     )
 
 

@@ -143,6 +143,8 @@ SIMULATOR_FIELDS = (
     "max_steps",
     "reset_on_collision",
     "remove_collided",
+    "respawn",
+    "respawn_horizon",
     "reward",
 )
 

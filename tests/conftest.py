@@ -107,12 +107,15 @@ def build_state(
     segments=None,
     discs=None,
     step=0,
+    start=None,
+    robot_step=0,
     slots=None,
     num_segments=None,
     num_discs=None,
 ) -> EnvState:
     """An :class:`EnvState` from plain lists: ``segments (S, 2, 2)``, ``discs (M, 3)``
-    rows ``[x, y, r]``. Unset fields are zero / False; the goal defaults far away.
+    rows ``[x, y, r]``. Unset fields are zero / False; the goal defaults far away, the
+    respawn point (``start``) to ``position``.
 
     ``slots``, ``num_segments`` and ``num_discs`` pad the state with inactive robots
     (parked far apart, far away) and masked obstacles, so scenes of different sizes share
@@ -133,6 +136,8 @@ def build_state(
             segments=segments,
             discs=discs,
             step=step,
+            start=start,
+            robot_step=robot_step,
             num_segments=num_segments,
             num_discs=num_discs,
         )
@@ -149,6 +154,10 @@ def build_state(
             active=pad(state.active, np.zeros(extra, bool)),
             arrived=pad(state.arrived, np.zeros(extra, bool)),
             collided=pad(state.collided, np.zeros(extra, bool)),
+            start=pad(state.start, park),
+            start_heading=pad(state.start_heading, np.zeros(extra)),
+            slot=pad(state.slot, np.zeros(extra, bool)),
+            robot_step=pad(state.robot_step, np.zeros(extra, np.int32)),
         )
     f32 = lambda x, shape: np.broadcast_to(np.asarray(x, np.float32), shape).copy()
     b = lambda x: np.zeros(n, bool) if x is None else np.asarray(x, bool).reshape(n)
@@ -183,6 +192,10 @@ def build_state(
         disc_radius=jnp.asarray(discs[:, 2]),
         disc_mask=jnp.asarray(disc_mask),
         step=jnp.asarray(step, jnp.int32),
+        start=jnp.asarray(position if start is None else f32(start, (n, 2))),
+        start_heading=jnp.asarray(f32(0.0 if heading is None else heading, (n,))),
+        slot=jnp.asarray(np.ones(n, bool) if active is None else b(active)),
+        robot_step=jnp.asarray(np.broadcast_to(np.asarray(robot_step, np.int32), (n,)).copy()),
     )
 
 

@@ -723,6 +723,126 @@ def test_remove_collided_takes_wrecks_out_of_the_world(scene):
 
 
 # ---------------------------------------------------------------------------------------
+# Respawn (the authors' training episodes)
+# ---------------------------------------------------------------------------------------
+RESPAWN = EnvParams.train(reset_on_collision=False, respawn=True, max_steps=5, respawn_horizon=12)
+# Robots 0 and 1 collide at once; robot 2, 2.2 m away, sees them; their starts are beyond
+# its 4 m sensing range.
+CRASH = dict(
+    position=[[0.0, 0.0], [0.45, 0.0], [0.2, 2.2]],
+    goal=[[0, -5], [0, -5], [5, 5]],
+    start=[[-3.0, -3.0], [3.0, -3.0], [0.2, 2.2]],
+    robot_step=[2, 2, 2],
+)
+
+
+def test_respawn_sends_collided_robots_back_while_the_others_go_on(scene):
+    state = scene(**CRASH)
+    obs, new, reward, terminated, truncated, info = step_env(state, params=RESPAWN)
+    np.testing.assert_array_equal(info["collided_now"], [True, True, False, False])
+    np.testing.assert_array_equal(info["respawned"], [True, True, False, False])
+    np.testing.assert_array_equal(terminated, [True, True, False, False])
+    assert not truncated.any() and not bool(info["episode_done"])
+    assert (reward[:2] < -1.0).all()  # the collision penalty is paid before the respawn
+    np.testing.assert_allclose(new.position[:2], [[-3.0, -3.0], [3.0, -3.0]])
+    np.testing.assert_array_equal(new.velocity[:2], 0.0)
+    np.testing.assert_array_equal(new.command[:2], 0.0)
+    assert new.active[:3].all() and not new.collided.any() and not new.arrived.any()
+    np.testing.assert_array_equal(new.robot_step[:3], [0, 0, 3])
+    # The observation before the respawn (bootstrapping) shows the wrecks to robot 2; the
+    # next one does not, and the respawned robots act again.
+    assert info["final_observation"].neighbour_mask[2].sum() == 2
+    assert obs.neighbour_mask[2].sum() == 0
+    plain = step_env(state, params=RESPAWN.replace(respawn=False))
+    assert_trees_close(info["final_observation"], plain[0])
+    np.testing.assert_allclose(reward, plain[2], rtol=1e-6, atol=1e-6)
+    _, _, _, _, _, info = step_env(jax.tree.map(jnp.asarray, new), params=RESPAWN)
+    assert info["acting"][:3].all()
+
+
+def test_respawn_when_a_robots_own_steps_run_out(scene):
+    # Robot 0 drives on and robot 1 is parked at its goal, both at their 5th step; robot 2
+    # has just started.
+    state = scene(
+        [[0.0, 0.0], [3.0, 0.0], [0.0, 3.0]],
+        goal=[[0, 5], [3.0, 0.0], [5, 5]],
+        start=[[-2.0, 0.0], [2.0, -2.0], [0.0, 3.0]],
+        arrived=[False, True, False],
+        robot_step=[4, 4, 0],
+    )
+    _obs, new, _, terminated, truncated, info = step_env(state, act([1, 0]), RESPAWN)
+    np.testing.assert_array_equal(info["respawned"], [True, True, False, False])
+    # Robot 0 is cut off like at an episode's end (bootstrapped); robot 1 had stopped.
+    np.testing.assert_array_equal(truncated, [True, False, False, False])
+    assert not terminated.any() and not bool(info["episode_done"])
+    np.testing.assert_allclose(new.position[:2], [[-2.0, 0.0], [2.0, -2.0]])
+    assert not new.arrived[1] and new.moving[:3].all()
+    np.testing.assert_array_equal(new.robot_step[:3], [0, 0, 1])
+
+
+def test_respawn_waits_for_a_clear_start(scene):
+    # Robot 2 stands parked on robot 0's start: robot 0 waits outside the world.
+    crash = dict(CRASH, arrived=[False, False, True])
+    crash["position"] = [[0.0, 0.0], [0.45, 0.0], [-3.0, -3.1]]
+    crash["goal"] = [[0, -5], [0, -5], [-3.0, -3.1]]
+    state = scene(**crash)
+    obs, new, *_, info = step_env(state, params=RESPAWN)
+    np.testing.assert_array_equal(info["respawned"], [True, True, False, False])
+    np.testing.assert_array_equal(new.active[:3], [False, True, True])
+    assert not new.moving[0] and not np.asarray(new.present(RESPAWN))[0]
+    np.testing.assert_allclose(new.position[1], [3.0, -3.0])
+    # Waiting, it is nobody's neighbour and earns nothing; it stays out while blocked.
+    assert obs.neighbour_mask[2].sum() == 0
+    _, still, reward, *_ = step_env(jax.tree.map(jnp.asarray, new), params=RESPAWN)
+    assert not still.active[0] and reward[0] == 0.0
+    # Robot 2 moves off: robot 0 comes back at its start.
+    position = np.array(still.position)
+    position[2] = [5.0, 5.0]
+    cleared = jax.tree.map(jnp.asarray, still).replace(position=jnp.asarray(position))
+    _, back, *_ = step_env(cleared, params=RESPAWN)
+    assert back.active[0] and back.moving[0]
+    np.testing.assert_allclose(back.position[0], [-3.0, -3.0])
+
+
+def test_respawn_episode_ends_when_everyone_is_home_or_at_its_horizon(scene):
+    # Every robot collided: without respawn the episode would end (nobody moves).
+    *_, info = step_env(
+        scene(
+            **dict(
+                CRASH,
+                position=CRASH["position"][:2],
+                goal=[[0, -5]] * 2,
+                start=CRASH["start"][:2],
+                robot_step=2,
+            )
+        ),
+        params=RESPAWN,
+    )
+    assert not bool(info["episode_done"]) and info["respawned"][:2].all()
+    home = scene([[0.0, 0.0], [3.0, 0.0]], goal=[[0.05, 0.0], [3.05, 0.0]], robot_step=4)
+    *_, truncated, info = step_env(home, params=RESPAWN)
+    assert bool(info["episode_done"]) and bool(info["episode_success"])
+    assert not info["respawned"].any() and not truncated.any()
+    late = scene(**dict(CRASH, step=11))
+    *_, terminated, truncated, info = step_env(late, params=RESPAWN)
+    assert bool(info["episode_done"]) and not info["respawned"].any()
+    np.testing.assert_array_equal(terminated, [True, True, False, False])
+    np.testing.assert_array_equal(truncated, [False, False, True, False])
+    # step resets the finished episode instead of respawning in it.
+    _obs, new, *_ = to_np(_step(KEY, jax.tree.map(jnp.asarray, late), act(), RESPAWN))
+    assert int(new.step) == 0
+
+
+def test_respawn_needs_episodes_that_survive_a_collision():
+    with pytest.raises(ConfigError, match=r"EnvParams\.respawn.*reset_on_collision=False"):
+        EnvParams.train(respawn=True)
+    with pytest.raises(ConfigError, match=r"EnvParams\.respawn_horizon.*range"):
+        EnvParams.train(reset_on_collision=False, respawn=True, respawn_horizon=0)
+    with pytest.raises(ConfigError, match=r"EnvParams\.respawn must be true or false"):
+        EnvParams(reset_on_collision=False, respawn=1)
+
+
+# ---------------------------------------------------------------------------------------
 # Non-finite actions
 # ---------------------------------------------------------------------------------------
 NON_FINITE = [

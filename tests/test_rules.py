@@ -183,6 +183,10 @@ def _random_states(count: int, seed: int = 0) -> tuple[EnvState, np.ndarray]:
         disc_radius=zeros(0),
         disc_mask=jnp.zeros((count, 0), bool),
         step=jnp.zeros(count, jnp.int32),
+        start=f32(position),
+        start_heading=f32(heading),
+        slot=jnp.ones((count, N), bool),
+        robot_step=jnp.zeros((count, N), jnp.int32),
     )
     return state, action.astype(np.float32)
 
