@@ -833,6 +833,25 @@ def test_respawn_episode_ends_when_everyone_is_home_or_at_its_horizon(scene):
     assert int(new.step) == 0
 
 
+def test_respawn_cycle_through_auto_reset_steps():
+    """Through ``step`` (what a rollout calls): each robot's own limit cuts it off every
+    ``max_steps`` steps, and the step after, it acts again from its start, at rest,
+    seeing the episode's first observation again."""
+    params = RESPAWN.replace(respawn_horizon=40)
+    obs, state = _reset(KEY, params)
+    first = to_np(obs)
+    for t in range(6):
+        obs, state, _, terminated, truncated, info = _step(KEY, state, act([1, 0], [1, 0]), params)
+        assert not terminated.any() and not bool(info["episode_done"])
+        np.testing.assert_array_equal(truncated[:2], [t == 4] * 2)
+        np.testing.assert_array_equal(info["acting"][:2], [True, True])
+        if t == 4:
+            assert_trees_close(to_np(obs), first)
+            moved = to_np(info["final_observation"])
+            assert not np.allclose(moved.proprio[:2], first.proprio[:2])
+    assert int(state.step) == 6 and np.asarray(state.robot_step)[:2].tolist() == [1, 1]
+
+
 def test_respawn_needs_episodes_that_survive_a_collision():
     with pytest.raises(ConfigError, match=r"EnvParams\.respawn.*reset_on_collision=False"):
         EnvParams.train(respawn=True)

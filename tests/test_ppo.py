@@ -30,7 +30,6 @@ from rvojax.ppo import (
     make_iteration,
     make_train,
     ppo_losses,
-    rollout,
     update,
     update_rule,
 )
@@ -338,34 +337,6 @@ def test_make_batch_bootstraps_and_flattens(learner):
             np.asarray(batch.action), np.asarray(transitions.action).reshape(-1, 2)
         )
     assert data["truncated"].any()
-
-
-def test_rollout_with_respawn_bootstraps_each_robots_own_time_limit(learner):
-    """Under ``EnvParams.respawn`` a robot's own step limit cuts its return (truncated,
-    with the observation before the respawn) and it drives again from its start, at rest,
-    in the same episode."""
-    params, _ = learner
-    env = NavigationEnv(CircleScenario(num_robots=3, radius=3.0), kappa=KAPPA)
-    env_params = EnvParams.train(
-        reset_on_collision=False, respawn=True, max_steps=5, respawn_horizon=40
-    )
-    keys = jax.random.split(jax.random.key(3), 2)
-    obs, state = jax.vmap(env.reset, in_axes=(0, None))(keys, env_params)
-    run = quick_jit(lambda p, s, o, k: rollout(env, env_params, NETWORK, p, s, o, k, 8))
-    _, _, tr, counters = jax.device_get(run(params, state, obs, jax.random.key(4)))
-    # Nobody gets near the centre or a goal in 5 steps from a 3 m circle.
-    assert not tr.terminated.any()
-    np.testing.assert_array_equal(tr.truncated.any(axis=(1, 2)), [0, 0, 0, 0, 1, 0, 0, 0])
-    assert tr.truncated[4].all() and tr.acting.all()
-    assert int(counters.episodes) == 0
-    # The step after the cut sees every robot back at its start, at rest: the episode's
-    # first observation again, and not the bootstrap observation.
-    for field in ("proprio", "neighbours", "neighbour_mask"):
-        first, again = getattr(tr.obs, field)[0], getattr(tr.obs, field)[5]
-        np.testing.assert_allclose(again, first, rtol=1e-6, atol=1e-6)
-    assert not np.allclose(tr.final_obs.proprio[4], tr.obs.proprio[5])
-    for x in jax.tree.leaves(tr):
-        assert np.all(np.isfinite(np.asarray(x, np.float64)))
 
 
 # ------------------------------------------------------------------ updates
