@@ -23,7 +23,12 @@ option ``PPOConfig.resets_per_step``; 0, the default: one reset per environment)
 
     python benchmarks/env_throughput.py --quick --scenarios circle-train,random-pool --resets 0,64
 
-Prints one JSON object per line: N, B, scenario, resets, robot_steps_per_s (median),
+``--episodes plain,respawn`` times each setting under each episode rule: ``plain``
+(``EnvParams.train()``: the episode restarts at the first collision) and ``respawn``
+(``EnvParams.respawn``, the authors' training episodes: a robot that collides or runs
+out of its own steps goes back to its start, which costs a second observation per step).
+
+Prints one JSON object per line: N, B, scenario, resets, episodes, robot_steps_per_s (median),
 env_steps_per_s, compile_s, pool_s (drawing the pool, random-pool only), step_us (per
 environment step of the whole batch), state_bytes (memory of the batched EnvState),
 repeats. The repetitions of all settings are interleaved (round-robin), so ratios
@@ -63,14 +68,26 @@ def build_scenario(name: str, num_robots: int, pool: int) -> tuple[Scenario, flo
     return scenario, time.perf_counter() - t0
 
 
+EPISODE_RULES = {
+    "plain": EnvParams.train(),
+    "respawn": EnvParams.train(reset_on_collision=False, respawn=True),
+}
+
+
 def prepare(
-    num_robots: int, batch: int, scenario: str, steps: int, pool: int = 4096, resets: int = 0
+    num_robots: int,
+    batch: int,
+    scenario: str,
+    steps: int,
+    pool: int = 4096,
+    resets: int = 0,
+    episodes: str = "plain",
 ) -> dict:
     """Compile one setting and run it once (warm-up). Returns the setting's row so far
     and, under ``"_run"``, a function ``repeat(r) -> seconds`` timing one repetition."""
     generator, pool_s = build_scenario(scenario, num_robots, pool)
     env = NavigationEnv(generator)
-    params = EnvParams.train()
+    params = EPISODE_RULES[episodes]
     keys = jax.random.split(jax.random.key(0), batch)
     _, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, params)
 
@@ -102,6 +119,7 @@ def prepare(
         "B": batch,
         "scenario": scenario,
         "resets": resets,
+        "episodes": episodes,
         "compile_s": round(compile_s, 2),
         "pool_s": round(pool_s, 2),
         "pool": pool if scenario == "random-pool" else 0,
@@ -156,8 +174,17 @@ def main() -> None:
         default="0",
         help="comma-separated shared reset draws per step (0: one per environment)",
     )
+    parser.add_argument(
+        "--episodes",
+        default="plain",
+        help=f"comma-separated episode rules of {tuple(EPISODE_RULES)} (plain: restart at "
+        "the first collision; respawn: the authors' per-robot respawn)",
+    )
     parser.add_argument("--repeats", type=int, default=5, help="timed repetitions (median)")
     args = parser.parse_args()
+    for name in args.episodes.split(","):
+        if name not in EPISODE_RULES:
+            parser.error(f"--episodes: {name!r} is not one of {tuple(EPISODE_RULES)}")
     print(
         json.dumps(
             {
@@ -185,7 +212,8 @@ def main() -> None:
         # Keep each repetition near 0.2-1 s: more steps for small batches.
         steps = max(20, min(2000, 200_000 // (n * b)))
         for resets in (int(r) for r in args.resets.split(",")):
-            cases.append(prepare(n, b, scenario, steps, args.pool, resets))
+            for episodes in args.episodes.split(","):
+                cases.append(prepare(n, b, scenario, steps, args.pool, resets, episodes))
     for r in range(args.repeats):
         for case in cases:
             case["_run"](r)
