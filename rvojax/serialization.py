@@ -12,6 +12,7 @@ import dataclasses
 import functools
 import types
 import typing
+from collections.abc import Sequence
 from typing import Any, TypeVar
 
 import numpy as np
@@ -93,22 +94,41 @@ def from_dict(cls: type[T], data: Any, where: str | None = None) -> T:
 def replace_path(config: T, path: str, value: Any) -> T:
     """``config`` with the dotted field ``path`` (e.g. ``"ppo.actor_lr"``) set to ``value``
     (a string is parsed to the field's type)."""
-    head, _, rest = path.partition(".")
+    return replace_paths(config, [(path, value)])
+
+
+def replace_paths(config: T, items: Sequence[tuple[str, Any]]) -> T:
+    """``config`` with every ``(dotted path, value)`` of ``items`` set, later ones winning.
+
+    The fields of one section are replaced together, so a check between two of them
+    (``EnvParams.respawn`` needs ``reset_on_collision=False``) sees their final values
+    whatever order they came in. A section set whole replaces the section; only the items
+    inside it that come later apply on top.
+    """
     names = {f.name for f in dataclasses.fields(config)}
-    if head not in names:
-        raise ConfigError(f"{type(config).__name__} has no field {head!r}; fields: {sorted(names)}")
-    if rest and not dataclasses.is_dataclass(getattr(config, head)):
-        raise ConfigError(
-            f"{type(config).__name__}.{head} is a value, not a config section: cannot set {path!r}"
-        )
-    if rest:
-        return dataclasses.replace(
-            config, **{head: replace_path(getattr(config, head), rest, value)}
-        )
-    tp = _hints(type(config))[head]
-    if isinstance(value, str):
-        value = _parse(tp, value, f"{type(config).__name__}.{head}")
-    return dataclasses.replace(config, **{head: value})
+    changes: dict[str, Any] = {}
+    nested: dict[str, list[tuple[str, Any]]] = {}
+    for path, value in items:
+        head, _, rest = path.partition(".")
+        if head not in names:
+            raise ConfigError(
+                f"{type(config).__name__} has no field {head!r}; fields: {sorted(names)}"
+            )
+        if rest and not dataclasses.is_dataclass(getattr(config, head)):
+            raise ConfigError(
+                f"{type(config).__name__}.{head} is a value, not a config section: "
+                f"cannot set {path!r}"
+            )
+        if rest:
+            nested.setdefault(head, []).append((rest, value))
+            continue
+        if isinstance(value, str):
+            value = _parse(_hints(type(config))[head], value, f"{type(config).__name__}.{head}")
+        changes[head] = value
+        nested.pop(head, None)
+    for head, inner in nested.items():
+        changes[head] = replace_paths(changes.get(head, getattr(config, head)), inner)
+    return dataclasses.replace(config, **changes) if changes else config
 
 
 def _parse(tp: Any, text: str, where: str) -> Any:

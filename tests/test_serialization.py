@@ -16,7 +16,7 @@ from rvojax import ConfigError, EnvParams, RewardParams
 from rvojax.config import PRESETS, StageConfig, TrainConfig, ValidationConfig, preset
 from rvojax.networks import NetworkConfig
 from rvojax.ppo import PPOConfig
-from rvojax.serialization import from_dict, replace_path, to_dict
+from rvojax.serialization import from_dict, replace_path, replace_paths, to_dict
 
 JSON_SCALARS = (str, int, float, bool, type(None))
 
@@ -216,6 +216,32 @@ def test_replace_path_stages_json():
     # A whole section as JSON: missing fields take their defaults.
     section = replace_path(BASE, "ppo", '{"num_envs": 2, "update_mode": "paper"}')
     assert section.ppo == PPOConfig(num_envs=2, update_mode="paper")
+
+
+def test_replace_paths_checks_related_fields_on_their_final_values():
+    # respawn needs reset_on_collision=False: alone it is refused, with it in either order
+    # it is accepted.
+    with pytest.raises(ConfigError, match=r"EnvParams\.respawn needs reset_on_collision"):
+        replace_path(BASE, "env.respawn", "true")
+    pair = [("env.respawn", "true"), ("env.reset_on_collision", "false")]
+    for items in (pair, pair[::-1]):
+        env = replace_paths(BASE, items).env
+        assert env.respawn is True and env.reset_on_collision is False
+    # Later items win; a section set whole drops the earlier items inside it and takes
+    # the later ones on top.
+    config = replace_paths(
+        BASE,
+        [
+            ("ppo.num_envs", "3"),
+            ("ppo.epochs", "2"),
+            ("ppo", '{"num_envs": 2}'),
+            ("ppo.minibatches", "1"),
+            ("seed", "4"),
+            ("seed", "5"),
+        ],
+    )
+    assert config.ppo == PPOConfig(num_envs=2, minibatches=1) and config.seed == 5
+    assert replace_paths(BASE, []) == BASE
 
 
 def test_replace_path_python_values():

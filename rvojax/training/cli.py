@@ -17,7 +17,7 @@ from pathlib import Path
 
 from rvojax.config import PRESETS, TrainConfig, preset
 from rvojax.policy import CheckpointError
-from rvojax.serialization import replace_path, to_dict
+from rvojax.serialization import replace_paths, to_dict
 from rvojax.training.driver import TrainResult, train
 from rvojax.training.grid import SweepGrid
 from rvojax.training.legs import TrainingDiverged
@@ -239,17 +239,15 @@ def _add_config_flags(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The preset with the config flags and ``--set`` overrides applied, in order."""
-    config = preset(args.preset or "default")
-    for flag, field in CONFIG_FLAGS:
-        value = getattr(args, flag)
-        if value is not None:
-            config = replace_path(config, field, value)
+    items = [(field, getattr(args, flag)) for flag, field in CONFIG_FLAGS]
+    items = [(field, value) for field, value in items if value is not None]
     for item in args.overrides:
         if "=" not in item:
             raise ConfigError(f"--set expects FIELD=VALUE, got {item!r}")
         field, value = item.split("=", 1)
-        config = replace_path(config, field.strip(), value.strip())
-    return config
+        items.append((field.strip(), value.strip()))
+    # All at once: a check between two fields sees both overrides, in either order.
+    return replace_paths(preset(args.preset or "default"), items)
 
 
 def resolve(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
