@@ -445,6 +445,11 @@ def _events(
     return collided_now, acting & reached & ~collided_now, hit_now
 
 
+def _never_respawns(params: EnvParams) -> bool:
+    """Whether ``params.respawn`` is off at trace time (then no respawn code is traced)."""
+    return rules.is_static(params.respawn) and not params.respawn
+
+
 def _episode_end(state: EnvState, collided_now: Array, params: EnvParams) -> tuple[Array, Array]:
     """``(episode_done (), due (N,))`` after a step that led to ``state``: whether the
     episode ends, and (with ``params.respawn``) the robots due back at their start: those
@@ -454,7 +459,7 @@ def _episode_end(state: EnvState, collided_now: Array, params: EnvParams) -> tup
         | (params.reset_on_collision & jnp.any(collided_now))
         | (state.step >= params.max_steps)
     )
-    if rules.is_static(params.respawn) and not params.respawn:
+    if _never_respawns(params):
         return plain, jnp.zeros_like(collided_now)
     everyone_home = ~jnp.any(state.slot & ~state.arrived)
     with_respawn = everyone_home | (state.step >= params.respawn_horizon)
@@ -560,9 +565,10 @@ class NavigationEnv:
         """Draw a layout from the scenario and return ``(observation, state)``."""
         layout = self.scenario(key)
         n = layout.start.shape[0]
+        heading = geo.wrap_angle(layout.heading)
         state = EnvState(
             position=layout.start,
-            heading=geo.wrap_angle(layout.heading),
+            heading=heading,
             velocity=jnp.zeros((n, 2)),
             command=jnp.zeros((n, 2)),
             goal=layout.goal,
@@ -577,7 +583,7 @@ class NavigationEnv:
             disc_mask=layout.disc_mask,
             step=jnp.zeros((), jnp.int32),
             start=layout.start,
-            start_heading=geo.wrap_angle(layout.heading),
+            start_heading=heading,
             slot=layout.active,
             robot_step=jnp.zeros(n, jnp.int32),
         )
@@ -663,11 +669,11 @@ class NavigationEnv:
             "episode_done": episode_done,
             "episode_success": episode_done & success,
             "episode_length": new_state.step,
+            "respawned": due,
         }
         obs = self.observe(new_state, params)
         info["final_observation"] = obs
-        info["respawned"] = due
-        if not (rules.is_static(params.respawn) and not params.respawn):
+        if not _never_respawns(params):
             new_state = _respawn(new_state, due, params)
             obs = self.observe(new_state, params)
         return obs, new_state, reward, terminated, truncated, info

@@ -96,9 +96,10 @@ def scene_state(
     stopped = np.zeros(n, bool) if arrived is None else np.asarray(arrived, bool).reshape(n)
     f32 = lambda x: jnp.asarray(x, jnp.float32)
     m, s = layout.num_discs, layout.num_segments
+    wrapped = f32(np.angle(np.exp(1j * layout.heading)))  # to (-pi, pi]
     return EnvState(
         position=f32(layout.start),
-        heading=f32(np.angle(np.exp(1j * layout.heading))),  # wrapped to (-pi, pi]
+        heading=wrapped,
         velocity=f32(np.where(stopped[:, None], 0.0, velocity)),
         command=f32(command),
         goal=f32(layout.goal),
@@ -113,7 +114,7 @@ def scene_state(
         disc_mask=jnp.ones(m, bool),
         step=jnp.zeros((), jnp.int32),
         start=f32(layout.start),
-        start_heading=f32(np.angle(np.exp(1j * layout.heading))),
+        start_heading=wrapped,
         slot=jnp.ones(n, bool),
         robot_step=jnp.zeros(n, jnp.int32),
     )
