@@ -608,12 +608,13 @@ def gpu_config(**overrides: Any) -> TrainConfig:
 
 def scenes_config(**overrides: Any) -> TrainConfig:
     """Fine-tune the shipped ``default`` policy on mixed scenes: 800 iterations of the
-    default's stage 3 (10-20 robots, its simulator settings and 16 environments) with
-    30 % of the episodes from the random scenario, 15 % from the randomised corridor,
-    15 % from the obstacle scene and the rest from the circle, 4 of the 16 environments
-    under the authors'-simulator rules and their ``mu = 1.0``, at a twentieth of the
-    learning rate (annealed over the 800 iterations), validated on random episodes
-    every 100 iterations. No candidate selection: there is one starting point.
+    default's stage 3 (10-20 robots and its simulator settings) on 32 environments, twice
+    the stage's 16, with 30 % of the episodes from the random scenario, 15 % from the
+    randomised corridor, 15 % from the obstacle scene and the rest from the circle, 8 of
+    the 32 environments under the authors'-simulator rules and their ``mu = 1.0``, at a
+    twentieth of the learning rate (annealed over the 800 iterations), validated on
+    random episodes every 100 iterations. No candidate selection: there is one starting
+    point.
     """
     base = default_config()
     stage = dataclasses.replace(
@@ -626,10 +627,13 @@ def scenes_config(**overrides: Any) -> TrainConfig:
         corridor_fraction=0.15,
         obstacle_fraction=0.15,
         layout_pool=4096,
+        # Twice the stage's batch at the same rate and iteration count: random 20 robots
+        # 0.71-0.73 over 500 held-out episodes on three seeds, against 0.62 from 16.
+        num_envs=2 * base.stages[2].num_envs,
         # A quarter of the environments under the authors' rules and mu = 1.0: without
         # them the fine-tune loses the authors'-conditions circle (20 robots 0.86 ->
         # 0.52) to the one-sided turn clip at mu = 1.0 (docs/experiments.md).
-        authors_envs=4,
+        authors_envs=base.stages[2].num_envs // 2,
     )
     values: dict[str, Any] = dict(
         name="scenes",

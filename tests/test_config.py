@@ -76,12 +76,13 @@ def test_scenes_preset_fine_tunes_the_shipped_policy_on_mixed_scenes():
     scenes, base = preset("scenes"), default_config()
     assert scenes.init_policy == "default" and len(scenes.stages) == 1
     stage, stage3 = scenes.stages[0], base.stages[2]
-    assert (stage.num_robots, stage.min_robots, stage.env, stage.num_envs) == (
+    assert (stage.num_robots, stage.min_robots, stage.env) == (
         stage3.num_robots,
         stage3.min_robots,
         stage3.env,
-        stage3.num_envs,
     )
+    # Twice stage 3's batch, at a smaller rate.
+    assert stage.num_envs == 2 * stage3.num_envs
     others = stage.random_fraction + stage.corridor_fraction + stage.obstacle_fraction
     assert 0 < others < 1 and stage.layout_pool > 0 and stage.lr_scale < stage3.lr_scale
     assert scenes.ppo.total_iterations == stage.iterations == scenes.total_iterations
