@@ -617,6 +617,9 @@ def scenes_config(**overrides: Any) -> TrainConfig:
     point.
     """
     base = default_config()
+    # Twice the stage's batch at the same rate and iteration count: random 20 robots
+    # 0.71-0.73 over 500 held-out episodes on three seeds, against 0.62-0.68 from 16.
+    num_envs = 2 * base.stages[2].num_envs
     stage = dataclasses.replace(
         base.stages[2],
         # Half the rate for twice the samples of the first 400 x 0.1: every seed gained
@@ -627,13 +630,11 @@ def scenes_config(**overrides: Any) -> TrainConfig:
         corridor_fraction=0.15,
         obstacle_fraction=0.15,
         layout_pool=4096,
-        # Twice the stage's batch at the same rate and iteration count: random 20 robots
-        # 0.71-0.73 over 500 held-out episodes on three seeds, against 0.62 from 16.
-        num_envs=2 * base.stages[2].num_envs,
+        num_envs=num_envs,
         # A quarter of the environments under the authors' rules and mu = 1.0: without
         # them the fine-tune loses the authors'-conditions circle (20 robots 0.86 ->
         # 0.52) to the one-sided turn clip at mu = 1.0 (docs/experiments.md).
-        authors_envs=base.stages[2].num_envs // 2,
+        authors_envs=num_envs // 4,
     )
     values: dict[str, Any] = dict(
         name="scenes",
