@@ -8,6 +8,7 @@ every checkpoint) reproduces a run. Presets:
 - ``paper``: the authors' hyperparameters (docs/method.md section 6), for reference runs;
 - ``scenes``: the shipped ``default`` policy fine-tuned on random, corridor and obstacle
   scenes mixed with the circle;
+- ``refined``: the shipped ``scenes`` policy fine-tuned once more the same way;
 - ``smoke``: a seconds-long run for tests and CI.
 """
 
@@ -81,6 +82,9 @@ class StageConfig:
         rounding, ..., ``mu = 1.0``), the stage's margins and rewards unchanged, so the
         policy also learns the dynamics the paper's numbers were measured in. It is
         still evaluated and shipped with its own ``mu``. 0: all physical.
+      random_parked: random episodes start with up to this many robots already parked on
+        their goals (``RandomScenario.parked``; at most ``num_robots - 1``): more of the
+        late, crowded states a random test episode ends in. 0: none.
     """
 
     num_robots: int = 10
@@ -98,6 +102,7 @@ class StageConfig:
     env: EnvParams | None = None
     layout_pool: int = 0
     authors_envs: int = 0
+    random_parked: int = 0
 
     def __post_init__(self) -> None:
         o = "StageConfig"
@@ -124,6 +129,7 @@ class StageConfig:
         check_range(o, "random_size", self.random_size, 0.0, MAX_EXTENT, low_open=True)
         check_range(o, "layout_pool", self.layout_pool, 0, MAX_POOL_SIZE, integer=True)
         check_range(o, "authors_envs", self.authors_envs, 0, 10**6, integer=True)
+        check_range(o, "random_parked", self.random_parked, 0, self.num_robots - 1, integer=True)
         if self.env is not None and not isinstance(self.env, EnvParams):
             raise ConfigError(f"{o}.env must be EnvParams or None, got {type(self.env).__name__}")
         # Building the scenario validates its geometry at construction time.
@@ -165,7 +171,7 @@ class StageConfig:
         random = RandomScenario(self.num_robots, self.random_size)
         scenes = {
             "circle": self._circle,
-            "random": lambda: self._pooled(random),
+            "random": lambda: self._pooled(dataclasses.replace(random, parked=self.random_parked)),
             "corridor": lambda: CorridorScenario(
                 self.num_robots, min_robots=self.min_robots, **RANDOMISED_CORRIDOR
             ),
@@ -189,6 +195,8 @@ class StageConfig:
             text = f"circle {robots}"
         else:
             text = f"{robots}: " + ", ".join(f"{name} {p:g}" for name, p in shares)
+        if self.random_parked and self.random_fraction:
+            text += f"; up to {self.random_parked} random robots parked at the start"
         if self.authors_envs:
             text += f"; {self.authors_envs} envs under the authors' rules"
         return text
@@ -649,6 +657,26 @@ def scenes_config(**overrides: Any) -> TrainConfig:
     return dataclasses.replace(base, **values)
 
 
+def refined_config(**overrides: Any) -> TrainConfig:
+    """Refine the shipped ``scenes`` policy: the ``scenes`` fine-tune run once more from
+    its result, 400 iterations with the learning-rate schedule started afresh (a
+    twentieth of the rate, annealed over the 400), the same mixture, batch and
+    validation.
+    """
+    scenes = scenes_config()
+    # A second schedule from the fine-tune's end: random 20 robots 0.73-0.77 over 500
+    # held-out episodes on three seeds, against 0.73 for the policy it starts from.
+    stage = dataclasses.replace(scenes.stages[0], iterations=400)
+    values: dict[str, Any] = dict(
+        name="refined",
+        init_policy="scenes",
+        stages=(stage,),
+        ppo=dataclasses.replace(scenes.ppo, total_iterations=stage.iterations),
+    )
+    values.update(overrides)
+    return dataclasses.replace(scenes, **values)
+
+
 def paper_config(**overrides: Any) -> TrainConfig:
     """The authors' setting: paper-sized network, full-batch PPO with their learning
     rates and iteration counts, 4 robots for 250 epochs then 10 robots for 1500."""
@@ -691,6 +719,7 @@ PRESETS = {
     "default": default_config,
     "gpu": gpu_config,
     "paper": paper_config,
+    "refined": refined_config,
     "scenes": scenes_config,
     "smoke": smoke_config,
 }

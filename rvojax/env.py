@@ -566,6 +566,8 @@ class NavigationEnv:
         layout = self.scenario(key)
         n = layout.start.shape[0]
         heading = geo.wrap_angle(layout.heading)
+        # A robot placed on its goal (a parked robot of the scenario) has arrived.
+        on_goal = geo.norm(layout.goal - layout.start) <= params.goal_tolerance
         state = EnvState(
             position=layout.start,
             heading=heading,
@@ -574,7 +576,7 @@ class NavigationEnv:
             goal=layout.goal,
             radius=layout.radius,
             active=layout.active,
-            arrived=jnp.zeros(n, bool),
+            arrived=layout.active & on_goal,
             collided=jnp.zeros(n, bool),
             segment=layout.segment,
             segment_mask=layout.segment_mask,

@@ -290,6 +290,8 @@ class RandomScenario:
       discs: static disc obstacles per episode.
       disc_radius: ``(low, high)``: each disc's radius is uniform in it (m).
       slots: robot slots (>= num_robots).
+      parked: at most this many robots start parked on their goals (0 to
+        ``num_robots - 1``; 0: none, the protocol's scenario).
     """
 
     num_robots: int = 10
@@ -300,10 +302,12 @@ class RandomScenario:
     discs: int = 0
     disc_radius: tuple[float, float] = (0.2, 0.5)
     slots: int | None = None
+    parked: int = 0
 
     def __post_init__(self) -> None:
         owner = "RandomScenario"
         _check_slots(owner, self.num_robots, self.slots)
+        check_range(owner, "parked", self.parked, 0, self.num_robots - 1, integer=True)
         _check_lengths(owner, self, ("size",))
         _check_body_radius(owner, self.body_radius)
         check_range(owner, "candidates", self.candidates, 1, 4096, integer=True)
@@ -401,14 +405,18 @@ class RandomScenario:
         k_points, k_head = jax.random.split(key)
         points = self.sample_points(k_points)
         n = self.num_robots
+        start, goal = points[:n], points[n : 2 * n]
+        if self.parked:
+            count = jax.random.randint(jax.random.fold_in(key, 2), (), 0, self.parked + 1)
+            start = jnp.where((jnp.arange(n) < count)[:, None], goal, start)
         disc_radius = None
         if self.discs:
             low, high = self.disc_radius
             k_radius = jax.random.fold_in(key, 1)
             disc_radius = jax.random.uniform(k_radius, (self.discs,), minval=low, maxval=high)
         return make_layout(
-            points[:n],
-            points[n : 2 * n],
+            start,
+            goal,
             _random_headings(k_head, n),
             self.body_radius,
             self.num_slots,

@@ -42,7 +42,7 @@ from rvojax.training import selection
 
 
 def test_presets_are_registered():
-    assert set(PRESETS) == {"default", "gpu", "paper", "scenes", "smoke"}
+    assert set(PRESETS) == {"default", "gpu", "paper", "refined", "scenes", "smoke"}
     for name, build in PRESETS.items():
         config = preset(name)
         assert config == build()
@@ -92,6 +92,18 @@ def test_scenes_preset_fine_tunes_the_shipped_policy_on_mixed_scenes():
     # The policy it starts from fits its network (raises otherwise).
     assert (scenes.network, scenes.kappa) == (base.network, base.kappa)
     selection.initial_policy_params(scenes)
+
+
+def test_refined_preset_is_the_scenes_fine_tune_again_from_its_result():
+    refined, scenes = preset("refined"), preset("scenes")
+    assert refined.init_policy == "scenes" and len(refined.stages) == 1
+    # The same stage for half as long, on a schedule of its own length.
+    assert refined.stages[0] == dataclasses.replace(scenes.stages[0], iterations=400)
+    assert refined.ppo == dataclasses.replace(scenes.ppo, total_iterations=400)
+    assert refined.total_iterations == 400
+    same = ("env", "network", "kappa", "validation", "selection", "seed")
+    assert all(getattr(refined, name) == getattr(scenes, name) for name in same)
+    selection.initial_policy_params(refined)
 
 
 def test_unknown_preset():
@@ -175,6 +187,15 @@ def test_stage_scenarios():
     mixed = StageConfig(num_robots=4, random_fraction=0.25, layout_pool=64).scenario()
     assert [type(s) for s in mixed.scenarios] == [CircleScenario, PooledScenario]
     assert StageConfig(layout_pool=64).scenario() == StageConfig().scenario()  # circle only
+    # Parked robots go to the random member only, and a count that parks every robot
+    # is refused by name.
+    parked = StageConfig(num_robots=4, random_fraction=0.5, random_parked=3, layout_pool=64)
+    assert parked.scenario().scenarios[1] == PooledScenario(
+        RandomScenario(num_robots=4, parked=3), size=64
+    )
+    assert parked.describe().endswith("up to 3 random robots parked at the start")
+    with pytest.raises(ConfigError, match=r"StageConfig\.random_parked"):
+        StageConfig(num_robots=4, random_fraction=0.5, random_parked=4)
 
 
 def test_stage_scene_mixture():

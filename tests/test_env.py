@@ -151,6 +151,20 @@ def test_reset_observation_by_hand():
     np.testing.assert_array_equal(obs.neighbour_mask, [[False] * 4 + [True]] * 2)
 
 
+def test_robot_placed_on_its_goal_has_arrived_at_reset():
+    """A parked start (``RandomScenario.parked``) is an arrived robot: stopped from the
+    first step, seen by the others as a static neighbour, and no part of the reward."""
+    env = NavigationEnv(LayoutScenario([[0.0, 0.0], [1.0, 0.0]], [[0.0, 0.0], [1.0, -3.0]]))
+    obs, state = quick_jit(env.reset)(KEY, TRAIN)
+    np.testing.assert_array_equal(state.arrived, [True, False])
+    np.testing.assert_allclose(obs.proprio[0, 2:4], 0.0)  # no desired velocity
+    action = jnp.array([[2.0, 2.0], [0.0, -2.0]])
+    _, new, reward, terminated, truncated, _ = quick_jit(env.step_env)(KEY, state, action, TRAIN)
+    np.testing.assert_array_equal(new.position[0], [0.0, 0.0])
+    np.testing.assert_array_equal([terminated[0], truncated[0], reward[0]], [False, False, 0.0])
+    assert not bool(new.arrived[1])
+
+
 def test_action_to_motion(scene):
     """docs/method.md section 2 through the environment: v_cmd = v + 0.5 a, then eq. 4, then the
     exact arc; the new velocity is v (cos theta, sin theta)."""

@@ -15,7 +15,7 @@ import pytest
 
 from rvojax import EnvParams, Observation, ppo
 from rvojax import policy as pol
-from rvojax.config import default_config, smoke_config
+from rvojax.config import default_config, preset, smoke_config
 from rvojax.networks import ActorCritic, NetworkConfig
 from rvojax.policy import (
     POLICY_FILE,
@@ -174,6 +174,16 @@ def test_shipped_default_comes_from_the_default_preset():
     assert policy.config == default.extended(3000, max_minutes=60.0)
     assert "validation" in policy.extra
     assert policy.extra["iteration"] <= default.total_iterations
+
+
+@pytest.mark.parametrize("name", ["scenes", "refined"])
+def test_shipped_fine_tunes_come_from_their_presets(name):
+    # README: each fine-tune ships the best checkpoint of `python train.py --preset NAME`
+    # from the shipped policy it names, stored with that preset's config field for field.
+    policy = load_policy(name)
+    assert policy.config == preset(name)
+    assert load_policy(policy.config.init_policy).config.network == policy.config.network
+    assert policy.extra["iteration"] <= policy.config.total_iterations
 
 
 def test_missing_policy_lists_shipped_names(tmp_path):

@@ -152,6 +152,27 @@ def test_random_lattice_fallback_spacing(size, min_distance, num_robots):
         assert np.all(np.abs(points) <= 0.5 * size + 1e-6)
 
 
+def test_random_parked_robots_start_on_their_goals():
+    """Each draw parks a uniform count in [0, parked] of robots on their goals; the
+    others keep the protocol's spacing, and every count is drawn."""
+    scen = RandomScenario(num_robots=8, parked=5)
+    lays = batch(scen, 200, seed=3)
+    on_goal = np.linalg.norm(lays.goal - lays.start, axis=-1) == 0.0
+    counts = on_goal.sum(axis=1)
+    assert set(counts.tolist()) == set(range(6))
+    for park, start, goal in zip(on_goal, lays.start, lays.goal, strict=True):
+        # The parked robots are a prefix: index order is random in this scenario.
+        assert np.all(park == (np.arange(8) < park.sum()))
+        points = np.concatenate([start[~park], goal])
+        assert pairwise(points).min() >= 1.0 - 1e-5
+    # parked = 0 is the protocol's scenario, draw for draw.
+    plain = batch(RandomScenario(num_robots=8), 4, seed=3)
+    again = batch(RandomScenario(num_robots=8, parked=0), 4, seed=3)
+    np.testing.assert_array_equal(plain.start, again.start)
+    with pytest.raises(ConfigError, match=r"RandomScenario\.parked"):
+        RandomScenario(num_robots=8, parked=8)  # at least one robot must drive
+
+
 def test_random_infeasible_raises():
     with pytest.raises(ConfigError, match=r"RandomScenario.*num_robots <= 60"):
         RandomScenario(num_robots=61)  # 122 points > 11 x 11 lattice

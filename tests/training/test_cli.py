@@ -177,6 +177,7 @@ def test_help_documents_every_flag(capsys):
         "default",
         "gpu",
         "paper",
+        "refined",
         "scenes",
         "smoke",
         "FIELD=VALUE",
