@@ -13,7 +13,8 @@ One environment has ``N`` robot slots (an axis of every array, with an active ma
 ``reward``, ``terminated`` and ``truncated`` have shape ``(N,)``.
 
 Episode rules (docs/method.md sections 1-4): a robot *terminates* the step it reaches its goal or
-collides, then stops and stays as a static obstacle. The episode ends when no robot is
+collides, then stops and stays as a static obstacle; one that a layout places on its
+goal (``RandomScenario.parked``) has arrived at reset. The episode ends when no robot is
 moving, at the first collision when ``reset_on_collision``, or after ``max_steps``; the
 robots still moving then are *truncated* (their return should be bootstrapped). With
 ``EnvParams.respawn`` (the authors' training episodes) a robot that collides or runs out
