@@ -665,7 +665,7 @@ def refined_config(**overrides: Any) -> TrainConfig:
     """
     scenes = scenes_config()
     # A second schedule from the fine-tune's end: random 20 robots 0.73-0.77 over 500
-    # held-out episodes on three seeds, against 0.73 for the policy it starts from.
+    # held-out episodes on four seeds, against 0.73 for the policy it starts from.
     stage = dataclasses.replace(scenes.stages[0], iterations=400)
     values: dict[str, Any] = dict(
         name="refined",
