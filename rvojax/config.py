@@ -85,6 +85,13 @@ class StageConfig:
       random_parked: random episodes start with up to this many robots already parked on
         their goals (``RandomScenario.parked``; at most ``num_robots - 1``): more of the
         late, crowded states a random test episode ends in. 0: none.
+      restart_schedule: if positive, the stage starts a fresh learner from the moving
+        average of the parameters the stage before ended with: new optimiser states and
+        a learning-rate schedule of its own, annealed over this many iterations from the
+        stage's full rate (``ppo.anneal_lr``; ``ppo.total_iterations`` is the schedule
+        of the other stages). Running a fine-tune again from its result is such a
+        stage, in the same run. 0: the run's schedule and optimiser states go on. Not on
+        the first stage, which always starts a fresh learner.
     """
 
     num_robots: int = 10
@@ -103,6 +110,7 @@ class StageConfig:
     layout_pool: int = 0
     authors_envs: int = 0
     random_parked: int = 0
+    restart_schedule: int = 0
 
     def __post_init__(self) -> None:
         o = "StageConfig"
@@ -130,6 +138,7 @@ class StageConfig:
         check_range(o, "layout_pool", self.layout_pool, 0, MAX_POOL_SIZE, integer=True)
         check_range(o, "authors_envs", self.authors_envs, 0, 10**6, integer=True)
         check_range(o, "random_parked", self.random_parked, 0, self.num_robots - 1, integer=True)
+        check_range(o, "restart_schedule", self.restart_schedule, 0, 10**7, integer=True)
         if self.env is not None and not isinstance(self.env, EnvParams):
             raise ConfigError(f"{o}.env must be EnvParams or None, got {type(self.env).__name__}")
         # Building the scenario validates its geometry at construction time.
@@ -140,6 +149,7 @@ class StageConfig:
         return dataclasses.replace(
             base,
             num_envs=self.num_envs or base.num_envs,
+            total_iterations=self.restart_schedule or base.total_iterations,
             actor_lr=base.actor_lr * self.lr_scale,
             critic_lr=base.critic_lr * self.lr_scale,
             encoder_lr=base.encoder_lr * self.lr_scale,
@@ -186,7 +196,8 @@ class StageConfig:
 
     def describe(self) -> str:
         """``circle x10``, or the robot range and scene mixture, e.g. ``x10-20: circle
-        0.7, random 0.3``, and the environments under the authors' rules if any."""
+        0.7, random 0.3``, the environments under the authors' rules and a restart of
+        the schedule if any."""
         robots = f"x{self.num_robots}"
         if self.min_robots is not None:
             robots = f"x{self.min_robots}-{self.num_robots}"
@@ -199,6 +210,8 @@ class StageConfig:
             text += f"; up to {self.random_parked} random robots parked at the start"
         if self.authors_envs:
             text += f"; {self.authors_envs} envs under the authors' rules"
+        if self.restart_schedule:
+            text += f"; a fresh learner on a {self.restart_schedule}-iteration schedule"
         return text
 
     def _circle(self) -> CircleScenario:
@@ -405,6 +418,11 @@ class TrainConfig:
 
     def _check_stage(self, index: int, stage: StageConfig) -> None:
         """The checks of a stage that need the run's other settings."""
+        if index == 0 and stage.restart_schedule:
+            raise ConfigError(
+                f"TrainConfig.stages[0].restart_schedule must be 0 (the first stage always "
+                f"starts a fresh learner on ppo.total_iterations), got {stage.restart_schedule}"
+            )
         if stage.env is not None and stage.env.action_scale != self.env.action_scale:
             raise ConfigError(
                 f"TrainConfig.stages[{index}].env.action_scale must equal "

@@ -257,6 +257,17 @@ def test_stage_ppo_overrides():
     )
 
 
+def test_a_restarted_stage_has_a_schedule_of_its_own():
+    base = PPOConfig(anneal_lr=True, total_iterations=900)
+    restarted = StageConfig(iterations=500, restart_schedule=400)
+    assert restarted.ppo(base).total_iterations == 400
+    assert dataclasses.replace(restarted.ppo(base), total_iterations=900) == base
+    assert TrainConfig(stages=(StageConfig(), restarted)).stages[1] == restarted
+    # The first stage always starts a fresh learner on the run's schedule.
+    with pytest.raises(ConfigError, match=r"stages\[0\]\.restart_schedule must be 0"):
+        TrainConfig(stages=(restarted,))
+
+
 def test_stage_env_overrides():
     base = EnvParams.train()
     assert StageConfig().env_params(base) is base
@@ -361,6 +372,8 @@ def test_selection_needs_a_stage_after_it():
         (dict(obstacle_fraction=-0.5), r"StageConfig\.obstacle_fraction"),
         (dict(random_fraction=0.5, corridor_fraction=0.3, obstacle_fraction=0.3), "at most 1"),
         (dict(num_robots=40, corridor_fraction=0.5), "CorridorScenario.*ranks"),
+        (dict(restart_schedule=-1), r"StageConfig\.restart_schedule"),
+        (dict(restart_schedule=2.5), r"StageConfig\.restart_schedule"),
     ],
 )
 def test_stage_config_validation(kwargs, pattern):

@@ -27,7 +27,14 @@ from rvojax.env import EnvParams, NavigationEnv, conditions_batch
 from rvojax.networks import NetworkConfig
 from rvojax.parallel import DataParallel, agree
 from rvojax.policy import save_policy
-from rvojax.ppo import PPOConfig, Runner, TrainState, init_runner, make_iteration
+from rvojax.ppo import (
+    PPOConfig,
+    Runner,
+    TrainState,
+    init_runner,
+    init_train_state,
+    make_iteration,
+)
 from rvojax.scenarios import Scenario
 from rvojax.training.checkpoints import save_training_checkpoint
 from rvojax.training.console import Clock, Console
@@ -97,6 +104,16 @@ def _stage_program(
     return StageProgram(
         env, env_params, ppo, jax.jit(make_iteration(env, env_params, network, ppo))
     )
+
+
+def entering_learner(config: TrainConfig, stage_index: int, train_state: TrainState) -> TrainState:
+    """The learner stage ``stage_index`` starts with, given the one the stage before ended
+    with: that one, or with the stage's ``restart_schedule`` a fresh learner at its
+    moving-average parameters (new optimiser states, schedule iteration 0), the
+    parameters a run keeps and a fine-tune from its result would start from."""
+    if not config.stages[stage_index].restart_schedule:
+        return train_state
+    return init_train_state(stage_program(config, stage_index).ppo, train_state.ema_params)
 
 
 def leg_template(config: TrainConfig, leg: Leg, train_state: TrainState) -> Runner:
@@ -256,8 +273,9 @@ def start_runner(
     session: Session, leg_index: int, train_state: TrainState | None, env_steps: Array
 ) -> Runner:
     """The runner leg ``leg_index`` starts from: fresh environments around the learner
-    carried from the leg before (a new one at stage 1), or, where the chosen candidate
-    takes over, its learner (and, chosen inside a stage, its environments) as kept."""
+    carried from the leg before (a new one at stage 1; restarted where the stage says so,
+    :func:`entering_learner`), or, where the chosen candidate takes over, its learner
+    (and, chosen inside a stage, its environments) as kept."""
     config = session.config
     leg = config.legs[leg_index]
     chosen = session.chosen
@@ -268,6 +286,8 @@ def start_runner(
     takes_over = selection.takes_over(config.legs, leg_index)
     if takes_over and not leg.start:
         train_state = selection.restore_chosen(session.run.candidates, train_state, chosen)
+    if not leg.start:
+        train_state = entering_learner(config, leg.stage, train_state)
     runner = init_runner(
         program.env,
         program.env_params,

@@ -51,7 +51,7 @@ from rvojax.serialization import to_dict
 from rvojax.training.checkpoints import restore_newest_good, save_training_checkpoint
 from rvojax.training.console import Clock, Console
 from rvojax.training.grid import Point, SweepGrid, describe, point_config
-from rvojax.training.legs import StageProgram, TrainingDiverged, stage_program
+from rvojax.training.legs import StageProgram, TrainingDiverged, entering_learner, stage_program
 from rvojax.training.metrics_log import MetricsLog, drop_records_after, iteration_record
 from rvojax.training.run_dir import RunDirectory, config_from_record, open_fresh, writing
 from rvojax.training.validation import Results, make_population_validator, validation_score
@@ -149,7 +149,10 @@ def stage_runners(
         train_states = _fresh_learners(config)(keys)
         env_steps = jnp.zeros(len(points), jnp.int32)
     else:
-        train_states, env_steps = carried.train_state, carried.env_steps
+        train_states = jax.vmap(lambda state: entering_learner(config, stage_index, state))(
+            carried.train_state
+        )
+        env_steps = carried.env_steps
     return _runner_builder(config, stage_index)(train_states, keys, env_steps)
 
 

@@ -187,6 +187,41 @@ def test_a_finished_run_extended_equals_the_longer_run(reference, runs, h):
     assert json.loads((extended / "config.json").read_text())["stages"][1]["iterations"] == 4
 
 
+def test_a_restarted_stage_is_a_fine_tune_of_the_stage_before(runs, h):
+    """A stage with ``restart_schedule`` trains as a second run fine-tuning the policy the
+    first stage kept (its moving average) would, with fresh optimiser states and a
+    schedule of its own: the same floats as a run whose first stage is empty (so its
+    one stage draws the keys of stage 2) started from that policy by ``init_policy``;
+    and a run resumed at the restart is the run that never stopped."""
+    smoke = smoke_config()
+    ppo = dataclasses.replace(smoke.ppo, anneal_lr=True, total_iterations=8)
+    first, second = smoke.stages
+    restarted = dataclasses.replace(second, restart_schedule=2)
+    chained = smoke_config(ppo=ppo, stages=(first, restarted))
+    assert [s.ppo(ppo).total_iterations for s in chained.stages] == [8, 2]
+    assert "a fresh learner on a 2-iteration schedule" in restarted.describe()
+    run, head, tuned = runs / "restarted", runs / "restart-head", runs / "restart-tuned"
+    train(chained, run, progress=False, log=quiet)
+    train(chained, head, progress=False, max_iterations=2, log=quiet)  # stage 1 alone
+    empty_first = dataclasses.replace(first, iterations=0)
+    fine_tune = dataclasses.replace(
+        chained, init_policy=str(head / "final"), stages=(empty_first, restarted)
+    )
+    train(fine_tune, tuned, progress=False, log=quiet)
+    h.assert_same_params(h.final_params(run), h.final_params(tuned))
+    # The learner itself differs from its average (decay 0.5): the restart starts from
+    # the average, as a fine-tune of the kept policy does.
+    learner = selection.fresh_train_state(chained, selection.learner_key(chained, 0))
+    template = legs_module.leg_template(chained, chained.legs[0], learner)
+    at_boundary, _ = restore_training_checkpoint(head / "checkpoints", template)
+    own = jax.tree.leaves(jax.device_get(at_boundary.train_state.params))
+    kept = jax.tree.leaves(h.final_params(head))
+    assert any(not np.array_equal(a, b) for a, b in zip(own, kept, strict=True))
+    # Resumed at the boundary, the run restarts its learner from the checkpoint.
+    train(chained, head, resume=True, progress=False, log=quiet)
+    h.assert_same_run(head, run)
+
+
 def test_a_capped_run_continues_with_a_new_limit(reference, runs, h):
     """A run its wall-time limit stopped resumes with ``--max-minutes`` (its new limit)
     and ends exactly as the run that never stopped."""

@@ -29,9 +29,12 @@ ITEMS = ["seeds=0:2", "lr_scale=2", "entropy_coef=0.01", "reward.collision_penal
 GRID = SweepGrid.parse(ITEMS)
 # Two stages like the smoke preset's second, whose 8-step episodes end inside every
 # rollout: the learners cross a stage boundary, fresh environments and all, into a stage
-# with one environment under the authors' rules (per-environment parameters).
+# with one environment under the authors' rules (per-environment parameters) that
+# restarts every learner from its moving average on a schedule of its own.
 _STAGE = StageConfig(num_robots=3, iterations=2, env=EnvParams().replace(max_steps=8))
-CONFIG = smoke_config(stages=(_STAGE, dataclasses.replace(_STAGE, authors_envs=1)))
+CONFIG = smoke_config(
+    stages=(_STAGE, dataclasses.replace(_STAGE, authors_envs=1, restart_schedule=2))
+)
 ITERATIONS = sum(stage.iterations for stage in CONFIG.stages)
 
 
