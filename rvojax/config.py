@@ -676,20 +676,24 @@ def scenes_config(**overrides: Any) -> TrainConfig:
 
 
 def refined_config(**overrides: Any) -> TrainConfig:
-    """Refine the shipped ``scenes`` policy: the ``scenes`` fine-tune run once more from
-    its result, 400 iterations with the learning-rate schedule started afresh (a
-    twentieth of the rate, annealed over the 400), the same mixture, batch and
-    validation.
+    """Refine the shipped ``scenes`` policy: the ``scenes`` fine-tune run twice more from
+    its result, each time 400 iterations on a learning-rate schedule of its own (a
+    twentieth of the rate, annealed over the 400) with fresh optimiser states, the second
+    from the first's moving average (``StageConfig.restart_schedule``); the same
+    mixture, batch and validation.
     """
     scenes = scenes_config()
-    # A second schedule from the fine-tune's end: random 20 robots 0.73-0.77 over 500
-    # held-out episodes on four seeds, against 0.73 for the policy it starts from.
-    stage = dataclasses.replace(scenes.stages[0], iterations=400)
+    # Each schedule from the one before's end: random 20 robots 0.78-0.81 over 500
+    # held-out episodes on two seeds, against 0.73-0.77 after the first stage alone (four
+    # seeds) and 0.73 at the start, the circle holding; a third pass moved the median no
+    # further (docs/experiments.md).
+    first = dataclasses.replace(scenes.stages[0], iterations=400)
+    second = dataclasses.replace(first, restart_schedule=first.iterations)
     values: dict[str, Any] = dict(
         name="refined",
         init_policy="scenes",
-        stages=(stage,),
-        ppo=dataclasses.replace(scenes.ppo, total_iterations=stage.iterations),
+        stages=(first, second),
+        ppo=dataclasses.replace(scenes.ppo, total_iterations=first.iterations),
     )
     values.update(overrides)
     return dataclasses.replace(scenes, **values)

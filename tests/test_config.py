@@ -94,13 +94,16 @@ def test_scenes_preset_fine_tunes_the_shipped_policy_on_mixed_scenes():
     selection.initial_policy_params(scenes)
 
 
-def test_refined_preset_is_the_scenes_fine_tune_again_from_its_result():
+def test_refined_preset_is_the_scenes_fine_tune_twice_more_from_its_result():
     refined, scenes = preset("refined"), preset("scenes")
-    assert refined.init_policy == "scenes" and len(refined.stages) == 1
-    # The same stage for half as long, on a schedule of its own length.
-    assert refined.stages[0] == dataclasses.replace(scenes.stages[0], iterations=400)
+    assert refined.init_policy == "scenes" and len(refined.stages) == 2
+    # The same stage twice for half as long, each on a schedule of its own length, the
+    # second restarting the learner from the first's result.
+    half = dataclasses.replace(scenes.stages[0], iterations=400)
+    assert refined.stages == (half, dataclasses.replace(half, restart_schedule=400))
     assert refined.ppo == dataclasses.replace(scenes.ppo, total_iterations=400)
-    assert refined.total_iterations == 400
+    assert [s.ppo(refined.ppo).total_iterations for s in refined.stages] == [400, 400]
+    assert refined.total_iterations == 800
     same = ("env", "network", "kappa", "validation", "selection", "seed")
     assert all(getattr(refined, name) == getattr(scenes, name) for name in same)
     selection.initial_policy_params(refined)
