@@ -8,7 +8,8 @@ every checkpoint) reproduces a run. Presets:
 - ``paper``: the authors' hyperparameters (docs/method.md section 6), for reference runs;
 - ``scenes``: the shipped ``default`` policy fine-tuned on random, corridor and obstacle
   scenes mixed with the circle;
-- ``refined``: the shipped ``scenes`` policy fine-tuned once more the same way;
+- ``refined``: the shipped ``scenes`` policy fine-tuned twice more the same way, in one
+  run (the second stage restarts the learner);
 - ``smoke``: a seconds-long run for tests and CI.
 """
 

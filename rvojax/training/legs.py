@@ -111,9 +111,10 @@ def entering_learner(config: TrainConfig, stage_index: int, train_state: TrainSt
     with: that one, or with the stage's ``restart_schedule`` a fresh learner at its
     moving-average parameters (new optimiser states, schedule iteration 0), the
     parameters a run keeps and a fine-tune from its result would start from."""
-    if not config.stages[stage_index].restart_schedule:
+    stage = config.stages[stage_index]
+    if not stage.restart_schedule:
         return train_state
-    return init_train_state(stage_program(config, stage_index).ppo, train_state.ema_params)
+    return init_train_state(stage.ppo(config.ppo), train_state.ema_params)
 
 
 def leg_template(config: TrainConfig, leg: Leg, train_state: TrainState) -> Runner:
