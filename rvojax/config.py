@@ -230,6 +230,7 @@ class StageConfig:
 
 # The scenarios a validation can run (several of them comma-separated).
 VALIDATION_SCENARIOS = ("circle", "random")
+KEPT_POLICIES = ("best", "final")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -245,6 +246,11 @@ class ValidationConfig:
         settings (results keyed ``"circle 10"``, ``"random 10"``, ... instead of
         ``"10"``), so a fine-tune on mixed scenes keeps no checkpoint that lost one.
       seed: base seed of the validation episodes.
+      keep: the policy the run hands over: ``best``, the best-validated moving average
+        (kept in ``best/``), or ``final``, the moving average at the end (``final/``;
+        validation then only monitors the run and no ``best/`` is written). A
+        fine-tune whose rate anneals to zero ends on its best policy more often than a
+        100-episode validation picks it: the pick's own noise wins the max.
     """
 
     every: int = 20
@@ -252,6 +258,7 @@ class ValidationConfig:
     robots: tuple[int, ...] = (10, 20)
     scenario: str = "circle"
     seed: int = 10_007
+    keep: str = "best"
 
     @property
     def scenarios(self) -> tuple[str, ...]:
@@ -271,6 +278,7 @@ class ValidationConfig:
             check_choice("ValidationConfig", "scenario", name, VALIDATION_SCENARIOS)
         object.__setattr__(self, "scenario", ",".join(names))
         check_range("ValidationConfig", "seed", self.seed, 0, 2**32 - 1, integer=True)
+        check_choice("ValidationConfig", "keep", self.keep, KEPT_POLICIES)
         if not all(is_concrete_number(r) for r in self.robots):
             raise ConfigError(f"ValidationConfig.robots must be robot numbers, got {self.robots!r}")
         for r in self.robots:
@@ -681,7 +689,8 @@ def refined_config(**overrides: Any) -> TrainConfig:
     its result, each time 400 iterations on a learning-rate schedule of its own (a
     twentieth of the rate, annealed over the 400) with fresh optimiser states, the second
     from the first's moving average (``StageConfig.restart_schedule``); the same
-    mixture, batch and validation.
+    mixture, batch and validation, which here only monitors: the run hands over its
+    final policy (``ValidationConfig.keep``).
     """
     scenes = scenes_config()
     # Each schedule from the one before's end: random 20 robots 0.78-0.81 over 500
@@ -695,6 +704,10 @@ def refined_config(**overrides: Any) -> TrainConfig:
         init_policy="scenes",
         stages=(first, second),
         ppo=dataclasses.replace(scenes.ppo, total_iterations=first.iterations),
+        # The run's final policy, not the best-validated one: on three seeds it matched
+        # or beat the pick at random 20 robots (0.80-0.81 against 0.73-0.81 over 500
+        # held-out episodes) and beat it in the corridor (docs/experiments.md).
+        validation=dataclasses.replace(scenes.validation, keep="final"),
     )
     values.update(overrides)
     return dataclasses.replace(scenes, **values)

@@ -225,7 +225,8 @@ def shipped_policies() -> list[str]:
 
 def resolve_policy_path(path_or_name: str | os.PathLike) -> Path:
     """A policy file from a name shipped in the package, a policy directory, a
-    ``policy.npz`` file, or a training run directory (its ``best/`` policy)."""
+    ``policy.npz`` file, or a training run directory (its ``best/`` policy, else its
+    ``final/`` one)."""
     text = str(path_or_name)
     candidates = []
     if os.sep not in text and not text.endswith(".npz"):
@@ -238,7 +239,8 @@ def resolve_policy_path(path_or_name: str | os.PathLike) -> Path:
     raise CheckpointError(
         f"no policy found at {text!r}: expected a shipped policy name {shipped_policies()}, a "
         "directory "
-        f"with {POLICY_FILE}, a {POLICY_FILE} file, or a training run directory with best/"
+        f"with {POLICY_FILE}, a {POLICY_FILE} file, or a training run directory with best/ "
+        "or final/"
     )
 
 

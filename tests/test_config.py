@@ -104,8 +104,11 @@ def test_refined_preset_is_the_scenes_fine_tune_twice_more_from_its_result():
     assert refined.ppo == dataclasses.replace(scenes.ppo, total_iterations=400)
     assert [s.ppo(refined.ppo).total_iterations for s in refined.stages] == [400, 400]
     assert refined.total_iterations == 800
-    same = ("env", "network", "kappa", "validation", "selection", "seed")
+    same = ("env", "network", "kappa", "selection", "seed")
     assert all(getattr(refined, name) == getattr(scenes, name) for name in same)
+    # The same validation, which only monitors: the run hands over its final policy.
+    assert scenes.validation.keep == "best"
+    assert refined.validation == dataclasses.replace(scenes.validation, keep="final")
     selection.initial_policy_params(refined)
 
 
@@ -398,6 +401,7 @@ def test_stage_config_validation(kwargs, pattern):
         (dict(robots=("ten",)), "robots"),
         (dict(seed=-1), "seed"),
         (dict(seed=0.5), "seed"),
+        (dict(keep="last"), "keep"),
     ],
 )
 def test_validation_config_validation(kwargs, pattern):

@@ -178,12 +178,16 @@ def test_shipped_default_comes_from_the_default_preset():
 
 @pytest.mark.parametrize("name", ["scenes", "refined"])
 def test_shipped_fine_tunes_come_from_their_presets(name):
-    # README: each fine-tune ships the best checkpoint of `python train.py --preset NAME`
-    # from the shipped policy it names, stored with that preset's config field for field.
+    # README: each fine-tune ships the policy `python train.py --preset NAME` hands over
+    # (its best checkpoint, or its final one with validation.keep = "final") from the
+    # shipped policy it names, stored with that preset's config field for field.
     policy = load_policy(name)
     assert policy.config == preset(name)
     assert load_policy(policy.config.init_policy).config.network == policy.config.network
-    assert policy.extra["iteration"] <= policy.config.total_iterations
+    if policy.config.validation.keep == "final":
+        assert policy.extra == {"iteration": policy.config.total_iterations, "candidate": 0}
+    else:
+        assert policy.extra["iteration"] <= policy.config.total_iterations
 
 
 def test_missing_policy_lists_shipped_names(tmp_path):

@@ -118,8 +118,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python train.py",
         description=(
             "Train the RL-RVO BiGRU actor-critic with PPO on the circle curriculum. "
-            "Prints a progress bar, writes metrics.jsonl, orbax checkpoints and the best "
-            "policy (by validation success) to the run directory."
+            "Prints a progress bar, writes metrics.jsonl, orbax checkpoints, the final "
+            "policy and the best one by validation success (unless the preset hands over "
+            "its final policy: validation.keep) to the run directory."
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
@@ -357,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     if jax.process_index() == 0:
-        print(_summary(result, run_dir))
+        print(_summary(result, run_dir, config.validation.keep))
     return 0
 
 
@@ -370,11 +371,13 @@ def _sweep_summary(result: SweepResult) -> int:
     return 0
 
 
-def _summary(result: TrainResult, run_dir: Path) -> str:
-    """The last line of a run that ended or stopped without an error."""
+def _summary(result: TrainResult, run_dir: Path, keep: str) -> str:
+    """The last line of a run that ended or stopped without an error (``keep``: the
+    config's ``validation.keep``)."""
     validated = result.best_score > -math.inf
     best = f"{result.best_score:.3f}" if validated else "n/a"
-    policy = run_dir / ("best" if validated else "final") / "policy.npz"
+    kept = "best" if validated and keep == "best" else "final"
+    policy = run_dir / kept / "policy.npz"
     line = (
         f"{'finished' if result.completed else 'stopped'} after {result.iterations} "
         f"iterations; best validation score {best}; policy: {policy}"

@@ -205,7 +205,8 @@ class Session:
 
     def validate_policy(self, runner: Runner, learner: int) -> float:
         """Validate the run's policy (the moving average, which is the learner's own
-        parameters when ema_decay is 0); keep it as best/ if it beats the best so far."""
+        parameters when ema_decay is 0); keep it as best/ if it beats the best so far
+        (unless the run hands over its final policy: ``validation.keep``)."""
         config, progress = self.config, self.progress
         params = runner.train_state.ema_params
         results = self.validate(params)
@@ -214,7 +215,7 @@ class Session:
         improved = score > progress.best_score
         if improved:
             progress.best_score = score
-        if improved and self.writer:
+        if improved and self.writer and config.validation.keep == "best":
             with writing(self.run.path / "best"):
                 save_policy(
                     self.run.path / "best",

@@ -225,7 +225,8 @@ class _Sweep:
         self.console.iteration(_mean_entry(entries), None, _best(self.progress.best_scores))
 
     def validate_learners(self, runners: Runner) -> None:
-        """Validate every learner's moving-average policy; keep each one's best."""
+        """Validate every learner's moving-average policy; keep each one's best (unless
+        the run hands over its final policies: ``validation.keep``)."""
         progress, points = self.progress, self.points
         params = runners.train_state.ema_params
         for index, results in enumerate(self.validate(params)):
@@ -234,6 +235,7 @@ class _Sweep:
             if improved:
                 progress.best_scores[index] = score
                 progress.best_iterations[index] = progress.iteration
+            if improved and self.config.validation.keep == "best":
                 with writing(self.learner_dir(index) / "best"):
                     save_policy(
                         self.learner_dir(index) / "best",

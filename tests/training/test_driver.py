@@ -167,6 +167,21 @@ def test_time_limit_stops_with_a_checkpoint(runs, h):
     assert read_policy(run / "final")[2]["stopped_early"]
 
 
+def test_a_run_that_hands_over_its_final_policy_writes_no_best(reference, runs, h):
+    """``validation.keep = "final"``: validation still runs and is logged, but no best/
+    is written, the last line and a policy lookup of the run name final/, and the
+    training itself is the reference's, float for float."""
+    run = runs / "keep-final"
+    code, out, err = h.run_main([*h.SMOKE, "--out", run, "--set", "validation.keep=final"])
+    assert code == 0, err
+    assert str(run / "final" / "policy.npz") in out and not (run / "best").exists()
+    _, validations = h.read_metrics(run)
+    _, reference_validations = h.read_metrics(reference[0])
+    assert [v["score"] for v in validations] == [v["score"] for v in reference_validations]
+    h.assert_same_params(h.final_params(run), h.final_params(reference[0]))
+    assert load_policy(run).extra == {"iteration": 4, "candidate": 0}
+
+
 def test_a_finished_run_extended_equals_the_longer_run(reference, runs, h):
     """``--resume --extend-iterations 2`` of the finished smoke run goes on inside its last
     stage, from the environments it ended with: the same floats as one uninterrupted run

@@ -156,6 +156,20 @@ def test_command_line_runs_and_resumes_a_sweep(swept, tmp_path, helpers, monkeyp
     assert not math.isinf(result.best_scores[0])
 
 
+def test_a_sweep_that_hands_over_final_policies_writes_no_best(swept, tmp_path):
+    """``validation.keep = "final"``: every learner is still validated, as in the sweep
+    that keeps its best, but only final/ policies are written."""
+    config = dataclasses.replace(
+        CONFIG, validation=dataclasses.replace(CONFIG.validation, keep="final")
+    )
+    run = tmp_path / "run"
+    result = train_sweep(config, GRID, run, progress=False, log=quiet)
+    assert result.best_scores == swept[1].best_scores
+    for index in range(GRID.size):
+        learner = run / "learners" / str(index)
+        assert (learner / "final").is_dir() and not (learner / "best").exists()
+
+
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
