@@ -248,9 +248,10 @@ class ValidationConfig:
       seed: base seed of the validation episodes.
       keep: the policy the run hands over: ``best``, the best-validated moving average
         (kept in ``best/``), or ``final``, the moving average at the end (``final/``;
-        validation then only monitors the run and no ``best/`` is written). A
-        fine-tune whose rate anneals to zero ends on its best policy more often than a
-        100-episode validation picks it: the pick's own noise wins the max.
+        validation then only monitors the run and no ``best/`` is written). In a
+        fine-tune whose rate anneals to zero the final policy held out as well as or
+        better than the pick of a 100-episode validation, whose maximum over a run's
+        validations is mostly the validation's own noise (docs/experiments.md).
     """
 
     every: int = 20

@@ -13,7 +13,8 @@ A run directory holds::
     candidates/<c>/      with candidate selection: each candidate's learner (and, chosen
                          inside a stage, its environments) at the selection, the chosen
                          one continued from here
-    best/policy.npz      the policy with the best validation score so far
+    best/policy.npz      the policy with the best validation score so far (none when
+                         validation.keep is "final": the run hands over final/)
     final/policy.npz     the policy at the end of the run (or where it stopped)
 
 The parts, each usable and testable on its own:
