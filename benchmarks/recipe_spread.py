@@ -2,7 +2,8 @@
 
 Trains the preset once per seed (``python train.py --preset P --seed S`` into
 ``OUT/seed-S``; a run already there is resumed, a finished one is kept), evaluates each
-run's best policy on the paper's protocol (circle and random, 6/10/14/16/20 robots, 100
+run's kept policy (its best by validation, or its final one where the preset keeps that)
+on the paper's protocol (circle and random, 6/10/14/16/20 robots, 100
 episodes, physical and authors' conditions) and prints one table: success per seed, the
 median over seeds, and the paper's RL-RVO row, with a mark on every figure below the
 paper's. Also writes ``OUT/spread.json``; each run's evaluation is kept in
@@ -58,6 +59,10 @@ def train_seed(preset_name: str, seed: int, run_dir: Path, init_policy: str | No
     }
 
 
+def _has_policy(run_dir: Path) -> bool:
+    return (run_dir / "config.json").is_file() and (kept_policy(run_dir) / "policy.npz").is_file()
+
+
 def _stopped_early(run_dir: Path) -> bool:
     from rvojax.policy import read_policy
 
@@ -65,12 +70,12 @@ def _stopped_early(run_dir: Path) -> bool:
 
 
 def evaluate_run(run_dir: Path, episodes: int, workers: int) -> dict:
-    """``{conditions: {scenario: {robots: success}}}`` of the run's best policy, read
+    """``{conditions: {scenario: {robots: success}}}`` of the run's kept policy, read
     from ``spread_eval.json`` when it was evaluated before at these episodes and this
     very policy file."""
     import hashlib
 
-    policy_hash = hashlib.sha256((run_dir / "best" / "policy.npz").read_bytes()).hexdigest()
+    policy_hash = hashlib.sha256((kept_policy(run_dir) / "policy.npz").read_bytes()).hexdigest()
     cache = run_dir / "spread_eval.json"
     if cache.is_file():
         stored = json.loads(cache.read_text())
@@ -79,17 +84,23 @@ def evaluate_run(run_dir: Path, episodes: int, workers: int) -> dict:
                 c: {s: {int(n): v for n, v in t.items()} for s, t in by_scenario.items()}
                 for c, by_scenario in stored["success"].items()
             }
-    table = _evaluate_best(run_dir, episodes, workers)
+    table = _evaluate_kept(run_dir, episodes, workers)
     record = {"episodes": episodes, "policy_sha256": policy_hash, "success": table}
     cache.write_text(json.dumps(record, indent=2))
     return table
 
 
-def _evaluate_best(run_dir: Path, episodes: int, workers: int) -> dict:
+def kept_policy(run_dir: Path) -> Path:
+    from rvojax.training.run_dir import RunDirectory
+
+    return RunDirectory(run_dir).kept_policy()
+
+
+def _evaluate_kept(run_dir: Path, episodes: int, workers: int) -> dict:
     from rvojax.evaluation import evaluate
 
     results = evaluate(
-        [str(run_dir / "best")],
+        [str(kept_policy(run_dir))],
         scenarios=SCENARIOS,
         robots=ROBOTS,
         episodes=episodes,
@@ -152,7 +163,7 @@ def main() -> None:
         "--then",
         metavar="PRESET",
         choices=presets,
-        help="also fine-tune each seed's best policy with this preset (same seed) and "
+        help="also fine-tune each seed's kept policy with this preset (same seed) and "
         "evaluate it: a two-phase recipe's spread",
     )
     args = parser.parse_args()
@@ -169,11 +180,11 @@ def main() -> None:
         for label, name, suffix in phases:
             run_dir = out / f"seed-{seed}{suffix}"
             init = str(first_run) if suffix else None
-            if not args.skip_training and (init is None or (first_run / "best").is_dir()):
+            if not args.skip_training and (init is None or _has_policy(first_run)):
                 training.append({"phase": label, **train_seed(name, seed, run_dir, init)})
                 print(json.dumps(training[-1]), flush=True)
-            if not (run_dir / "best" / "policy.npz").is_file():
-                print(f"{run_dir}: no best policy, skipped", file=sys.stderr)
+            if not _has_policy(run_dir):
+                print(f"{run_dir}: no kept policy, skipped", file=sys.stderr)
                 continue
             table = evaluate_run(run_dir, args.episodes, args.workers)
             tables[label][str(seed)] = table

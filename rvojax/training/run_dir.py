@@ -109,6 +109,12 @@ class RunDirectory:
             raise CheckpointError(f"{self.config_file}: unreadable ({error})") from error
         return config_from_record({"config": data}, str(self.config_file))
 
+    def kept_policy(self) -> Path:
+        """The directory of the policy the run hands over: ``best/`` when its config
+        keeps the best-validated one (``validation.keep``), else ``final/``."""
+        keep = self.read_config().validation.keep
+        return self.path / ("best" if keep == "best" else "final")
+
     def write_config(self, config: TrainConfig) -> None:
         """Write ``config.json`` through a temporary file (a kill leaves none or all)."""
         tmp = self.config_file.with_name(CONFIG_FILE + ".tmp")

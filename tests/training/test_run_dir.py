@@ -4,6 +4,7 @@ and write failures turned into RunWriteError."""
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import json
 import os
@@ -57,6 +58,16 @@ def test_restart_keeps_the_config_and_refuses_another(tmp_path):
     assert "from iteration 0" in messages[0]
     assert sorted(os.listdir(run.path)) == ["config.json"]
     assert stored_config(run.path) == smoke_config()
+
+
+@pytest.mark.parametrize("keep", ["best", "final"])
+def test_the_kept_policy_is_the_one_the_config_hands_over(tmp_path, keep):
+    run = RunDirectory(tmp_path / "run")
+    run.create()
+    config = smoke_config()
+    validation = dataclasses.replace(config.validation, keep=keep)
+    run.write_config(dataclasses.replace(config, validation=validation))
+    assert run.kept_policy() == run.path / keep
 
 
 def test_stored_config_prefers_the_newest_readable_checkpoint(tmp_path):
