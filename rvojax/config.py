@@ -262,6 +262,11 @@ class ValidationConfig:
     keep: str = "best"
 
     @property
+    def keeps_best(self) -> bool:
+        """Whether the run writes and hands over ``best/`` (else ``final/`` alone)."""
+        return self.keep == "best"
+
+    @property
     def scenarios(self) -> tuple[str, ...]:
         """The validated scenarios, in the order given."""
         return tuple(self.scenario.split(","))

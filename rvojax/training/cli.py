@@ -358,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     if jax.process_index() == 0:
-        print(_summary(result, run_dir, config.validation.keep))
+        print(_summary(result, run_dir, config.validation.keeps_best))
     return 0
 
 
@@ -371,12 +371,12 @@ def _sweep_summary(result: SweepResult) -> int:
     return 0
 
 
-def _summary(result: TrainResult, run_dir: Path, keep: str) -> str:
-    """The last line of a run that ended or stopped without an error (``keep``: the
-    config's ``validation.keep``)."""
+def _summary(result: TrainResult, run_dir: Path, keeps_best: bool) -> str:
+    """The last line of a run that ended or stopped without an error (``keeps_best``:
+    the config's ``validation.keeps_best``)."""
     validated = result.best_score > -math.inf
     best = f"{result.best_score:.3f}" if validated else "n/a"
-    kept = "best" if validated and keep == "best" else "final"
+    kept = "best" if validated and keeps_best else "final"
     policy = run_dir / kept / "policy.npz"
     line = (
         f"{'finished' if result.completed else 'stopped'} after {result.iterations} "

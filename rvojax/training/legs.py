@@ -215,7 +215,7 @@ class Session:
         improved = score > progress.best_score
         if improved:
             progress.best_score = score
-        if improved and self.writer and config.validation.keep == "best":
+        if improved and self.writer and config.validation.keeps_best:
             with writing(self.run.path / "best"):
                 save_policy(
                     self.run.path / "best",

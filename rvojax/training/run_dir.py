@@ -112,8 +112,7 @@ class RunDirectory:
     def kept_policy(self) -> Path:
         """The directory of the policy the run hands over: ``best/`` when its config
         keeps the best-validated one (``validation.keep``), else ``final/``."""
-        keep = self.read_config().validation.keep
-        return self.path / ("best" if keep == "best" else "final")
+        return self.path / ("best" if self.read_config().validation.keeps_best else "final")
 
     def write_config(self, config: TrainConfig) -> None:
         """Write ``config.json`` through a temporary file (a kill leaves none or all)."""

@@ -235,7 +235,7 @@ class _Sweep:
             if improved:
                 progress.best_scores[index] = score
                 progress.best_iterations[index] = progress.iteration
-            if improved and self.config.validation.keep == "best":
+            if improved and self.config.validation.keeps_best:
                 with writing(self.learner_dir(index) / "best"):
                     save_policy(
                         self.learner_dir(index) / "best",
