@@ -766,6 +766,16 @@ PRESETS = {
     "smoke": smoke_config,
 }
 
+# One line per preset for ``train.py --help``; a test keeps it in step with PRESETS.
+PRESET_SUMMARIES = {
+    "default": "fast, tuned for a CPU; used when not given",
+    "gpu": "the default recipe at 64x the batch, for an accelerator",
+    "paper": "the authors' hyperparameters",
+    "refined": "the shipped scenes policy fine-tuned twice more, handing over its final policy",
+    "scenes": "the shipped default fine-tuned on random, corridor and obstacle scenes",
+    "smoke": "seconds, for testing",
+}
+
 
 def preset(name: str, **overrides: Any) -> TrainConfig:
     if name not in PRESETS:

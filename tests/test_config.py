@@ -22,6 +22,7 @@ from rvojax import (
     RewardParams,
 )
 from rvojax.config import (
+    PRESET_SUMMARIES,
     PRESETS,
     Leg,
     SelectionConfig,
@@ -43,6 +44,7 @@ from rvojax.training import selection
 
 def test_presets_are_registered():
     assert set(PRESETS) == {"default", "gpu", "paper", "refined", "scenes", "smoke"}
+    assert set(PRESET_SUMMARIES) == set(PRESETS)
     for name, build in PRESETS.items():
         config = preset(name)
         assert config == build()

@@ -94,10 +94,11 @@ def _add_setting_arguments(parser: argparse.ArgumentParser) -> None:
         default="default",
         help="comma-separated policies: desired (naive straight-to-goal), orca, nh-orca, "
         "a shipped policy name (e.g. default), a policy directory or policy.npz file, or "
-        "a training run directory (its best/ policy); a network policy followed by "
-        ":sampled (e.g. scenes:sampled) acts with draws of its Gaussian, from the episode "
-        "seeds, instead of the deterministic mean (not the paper's protocol: a probe of the "
-        "mean's own failure modes); default: default",
+        "a training run directory (the policy it hands over: best/, or final/ where the "
+        "run keeps its final one); a network policy followed by :sampled (e.g. "
+        "scenes:sampled) acts with draws of its Gaussian, from the episode seeds, instead "
+        "of the deterministic mean (not the paper's protocol: a probe of the mean's own "
+        "failure modes); default: default",
     )
     parser.add_argument(
         "--scenarios",

@@ -39,7 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
         "policy",
         metavar="POLICY",
         help="a shipped policy name (e.g. default), a policy directory or policy.npz file, "
-        "or a training run directory (its best/ policy)",
+        "or a training run directory (the policy it hands over: best/, or final/ where "
+        "the run keeps its final one)",
     )
     parser.add_argument(
         "out_dir",

@@ -15,7 +15,7 @@ import math
 import sys
 from pathlib import Path
 
-from rvojax.config import PRESETS, TrainConfig, preset
+from rvojax.config import PRESET_SUMMARIES, PRESETS, TrainConfig, preset
 from rvojax.policy import CheckpointError
 from rvojax.serialization import replace_paths, to_dict
 from rvojax.training.driver import TrainResult, train
@@ -128,10 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--preset",
         default=None,
         choices=sorted(PRESETS),
-        help="configuration preset: default (fast, tuned for a CPU; used when not given), "
-        "gpu (the default recipe at 64x the batch, for an accelerator), paper (the "
-        "authors' hyperparameters), scenes (the shipped default fine-tuned on random, "
-        "corridor and obstacle scenes), smoke (seconds, for testing)",
+        help="configuration preset: "
+        + ", ".join(f"{name} ({PRESET_SUMMARIES[name]})" for name in sorted(PRESETS)),
     )
     parser.add_argument(
         "--out",

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from rvojax.config import TrainConfig, smoke_config
+from rvojax.config import PRESETS, TrainConfig, smoke_config
 from rvojax.serialization import from_dict, to_dict
 from rvojax.training import build_parser, main
 
@@ -173,6 +173,9 @@ def test_help_documents_every_flag(capsys):
         assert action.help and len(action.help) > 10, action.option_strings
     for flag in EXPECTED_FLAGS:
         assert flag in text, flag
+    (preset_action,) = [a for a in build_parser()._actions if "--preset" in a.option_strings]
+    for name in PRESETS:
+        assert f"{name} (" in preset_action.help, name
     for word in (
         "default",
         "gpu",
