@@ -241,6 +241,64 @@ def _episode_stats(carry: _Carry) -> EpisodeStats:
     )
 
 
+def _initial_carry(state: EnvState, obs: Observation) -> _Carry:
+    e, n = state.active.shape
+    return _Carry(
+        state=state,
+        obs=obs,
+        finished=jnp.zeros(e, bool),
+        length=jnp.zeros(e, jnp.int32),
+        speed_sum=jnp.zeros((e, n)),
+        moving_steps=jnp.zeros((e, n), jnp.int32),
+        team_speed_sum=jnp.zeros(e),
+        arrival_step=jnp.zeros((e, n), jnp.int32),
+        first_hit=jnp.zeros(e, jnp.int32),
+    )
+
+
+def _advance(
+    env: NavigationEnv,
+    params: EnvParams,
+    controller: Controller,
+    act_keys: Array,
+    robots: Array,
+    carry: _Carry,
+    t: Array,
+) -> _Carry:
+    """Advance every unfinished episode by step ``t`` and add it to the statistics;
+    finished episodes keep their state. ``act_keys``: (E,) keys, one per episode;
+    ``robots``: (E,) the episodes' robot counts at the start, at least 1."""
+    step_keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(act_keys)
+    action = jax.vmap(controller, in_axes=(0, 0, 0, None))(
+        step_keys, carry.obs, carry.state, params
+    )
+    obs, new_state, _, _, _, info = jax.vmap(env.step_env, in_axes=(0, 0, 0, None))(
+        step_keys, carry.state, action, params
+    )
+    live = ~carry.finished
+
+    def keep(new, old):
+        mask = live.reshape(live.shape + (1,) * (new.ndim - 1))
+        return jnp.where(mask, new, old)
+
+    acting = info["acting"] & live[:, None]
+    # The speed driven during the step (a robot arriving now ends it at rest).
+    speed = jnp.where(acting, info["speed"], 0.0)
+    arrived_now = info["arrived_now"] & live[:, None]
+    hit = jnp.max(jnp.where(live[:, None], info["hit_now"], 0), axis=1)
+    return _Carry(
+        state=jax.tree.map(keep, new_state, carry.state),
+        obs=jax.tree.map(keep, obs, carry.obs),
+        finished=carry.finished | info["episode_done"],
+        length=jnp.where(live, info["episode_length"], carry.length),
+        speed_sum=carry.speed_sum + speed,
+        moving_steps=carry.moving_steps + acting.astype(jnp.int32),
+        team_speed_sum=carry.team_speed_sum + jnp.sum(speed, axis=1) / robots,
+        arrival_step=jnp.where(arrived_now, t + 1, carry.arrival_step),
+        first_hit=jnp.where(carry.first_hit == 0, hit, carry.first_hit),
+    )
+
+
 def _run_batch(
     env: NavigationEnv,
     params: EnvParams,
@@ -254,50 +312,8 @@ def _run_batch(
     """:func:`run_from_states` for one group of episodes, in one early-exit loop."""
     num_steps = int(params.max_steps)
     e, n = state.active.shape
-
-    carry = _Carry(
-        state=state,
-        obs=obs,
-        finished=jnp.zeros(e, bool),
-        length=jnp.zeros(e, jnp.int32),
-        speed_sum=jnp.zeros((e, n)),
-        moving_steps=jnp.zeros((e, n), jnp.int32),
-        team_speed_sum=jnp.zeros(e),
-        arrival_step=jnp.zeros((e, n), jnp.int32),
-        first_hit=jnp.zeros(e, jnp.int32),
-    )
+    carry = _initial_carry(state, obs)
     robots = jnp.maximum(jnp.sum(state.active, axis=1), 1)
-
-    def one_step(carry: _Carry, t: Array) -> _Carry:
-        step_keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(act_keys)
-        action = jax.vmap(controller, in_axes=(0, 0, 0, None))(
-            step_keys, carry.obs, carry.state, params
-        )
-        obs, new_state, _, _, _, info = jax.vmap(env.step_env, in_axes=(0, 0, 0, None))(
-            step_keys, carry.state, action, params
-        )
-        live = ~carry.finished
-
-        def keep(new, old):
-            mask = live.reshape(live.shape + (1,) * (new.ndim - 1))
-            return jnp.where(mask, new, old)
-
-        acting = info["acting"] & live[:, None]
-        # The speed driven during the step (a robot arriving now ends it at rest).
-        speed = jnp.where(acting, info["speed"], 0.0)
-        arrived_now = info["arrived_now"] & live[:, None]
-        hit = jnp.max(jnp.where(live[:, None], info["hit_now"], 0), axis=1)
-        return _Carry(
-            state=jax.tree.map(keep, new_state, carry.state),
-            obs=jax.tree.map(keep, obs, carry.obs),
-            finished=carry.finished | info["episode_done"],
-            length=jnp.where(live, info["episode_length"], carry.length),
-            speed_sum=carry.speed_sum + speed,
-            moving_steps=carry.moving_steps + acting.astype(jnp.int32),
-            team_speed_sum=carry.team_speed_sum + jnp.sum(speed, axis=1) / robots,
-            arrival_step=jnp.where(arrived_now, t + 1, carry.arrival_step),
-            first_hit=jnp.where(carry.first_hit == 0, hit, carry.first_hit),
-        )
 
     # Positions (and snapshots) are written into preallocated buffers (empty ones when
     # not recorded), so the early-exit loop can record them too.
@@ -317,7 +333,7 @@ def _run_batch(
 
     def body(loop):
         t, carry, buffer, snaps = loop
-        carry = one_step(carry, t)
+        carry = _advance(env, params, controller, act_keys, robots, carry, t)
         if record_positions:
             buffer = jax.lax.dynamic_update_index_in_dim(buffer, carry.state.position, t + 1, 0)
         if snapshot_every > 0:
