@@ -9,9 +9,11 @@ median over seeds, and the paper's RL-RVO row, with a mark on every figure below
 paper's. Also writes ``OUT/spread.json``; each run's evaluation is kept in
 ``OUT/seed-S/spread_eval.json`` (a rerun only evaluates what is new).
 
-``--then P2`` adds a fine-tune per seed: ``python train.py --preset P2 --seed S
---init-policy OUT/seed-S`` into ``OUT/seed-S-P2``, evaluated the same way, so a two-phase
-recipe (e.g. ``default`` then ``scenes``) gets its own spread over the same seeds.
+``--then P2[,P3...]`` adds fine-tunes per seed, each from the phase before: ``python
+train.py --preset P2 --seed S --init-policy OUT/seed-S`` into ``OUT/seed-S-P2``, then P3
+from that into ``OUT/seed-S-P2-P3``, each evaluated the same way, so a recipe of several
+phases (e.g. ``default``, then ``scenes``, then ``refined``) gets the spread of every
+phase over the same seeds.
 
 With candidate selection (the default preset), seed S trains the candidates S, S+1, S+2,
 so seeds 3 apart or more never share a learner. The default's own seed (0, with 1 and 2)
@@ -19,7 +21,7 @@ is what the recipe was tuned on: leave it out.
 
     python benchmarks/recipe_spread.py --seeds 100,200,300 --out runs/spread
     python benchmarks/recipe_spread.py --seeds 100 --skip-training    # evaluate only
-    python benchmarks/recipe_spread.py --seeds 100,200,300 --out runs/spread --then scenes
+    python benchmarks/recipe_spread.py --seeds 100,200,300 --out runs/spread --then scenes,refined
 """
 
 from __future__ import annotations
@@ -148,6 +150,17 @@ def spread_table(per_seed: dict[str, dict]) -> str:
     return "\n".join(rows)
 
 
+def phases(first: str, then: list[str]) -> list[tuple[str, str, str]]:
+    """``(label, preset, run-directory suffix)`` per phase: ``first`` trained from
+    scratch, each of ``then`` fine-tuned from the phase before, e.g. ("default ->
+    scenes", "scenes", "-scenes"). Labels name the whole chain, so they are unique."""
+    out = [(first, first, "")]
+    for name in then:
+        label, _, suffix = out[-1]
+        out.append((f"{label} -> {name}", name, f"{suffix}-{name}"))
+    return out
+
+
 def main() -> None:
     from rvojax.config import PRESETS
 
@@ -161,28 +174,29 @@ def main() -> None:
     parser.add_argument("--skip-training", action="store_true", help="evaluate existing runs")
     parser.add_argument(
         "--then",
-        metavar="PRESET",
-        choices=presets,
-        help="also fine-tune each seed's kept policy with this preset (same seed) and "
-        "evaluate it: a two-phase recipe's spread",
+        metavar="PRESET[,PRESET...]",
+        default="",
+        help="also fine-tune each seed's kept policy with these presets in turn (same "
+        "seed, each from the one before) and evaluate each: a multi-phase recipe's spread",
     )
     args = parser.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
+    then = [name for name in args.then.split(",") if name]
+    for name in then:
+        if name not in PRESETS:
+            parser.error(f"--then: unknown preset {name!r}; choose from {presets}")
     out = Path(args.out)
-    # (label, preset, run-directory suffix); the fine-tune starts from the first phase's run.
-    phases = [(args.preset, args.preset, "")]
-    if args.then:
-        phases.append((f"{args.then} after {args.preset}", args.then, f"-{args.then}"))
-    tables: dict[str, dict[str, dict]] = {label: {} for label, _, _ in phases}
+    recipe = phases(args.preset, then)
+    tables: dict[str, dict[str, dict]] = {label: {} for label, _, _ in recipe}
     training = []
     for seed in seeds:
-        first_run = out / f"seed-{seed}"
-        for label, name, suffix in phases:
+        init = None
+        for label, name, suffix in recipe:
             run_dir = out / f"seed-{seed}{suffix}"
-            init = str(first_run) if suffix else None
-            if not args.skip_training and (init is None or _has_policy(first_run)):
+            if not args.skip_training and (init is None or _has_policy(Path(init))):
                 training.append({"phase": label, **train_seed(name, seed, run_dir, init)})
                 print(json.dumps(training[-1]), flush=True)
+            init = str(run_dir)
             if not _has_policy(run_dir):
                 print(f"{run_dir}: no kept policy, skipped", file=sys.stderr)
                 continue
@@ -195,7 +209,7 @@ def main() -> None:
     print(text)
     record = {
         "preset": args.preset,
-        "then": args.then,
+        "then": then,
         "episodes": args.episodes,
         "training": training,
         "success": tables,
