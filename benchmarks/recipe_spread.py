@@ -161,6 +161,19 @@ def phases(first: str, then: list[str]) -> list[tuple[str, str, str]]:
     return out
 
 
+def _preset_list(text: str) -> list[str]:
+    """``--then``'s value: comma-separated preset names, each a registered preset."""
+    from rvojax.config import PRESETS
+
+    names = [name for name in text.split(",") if name]
+    for name in names:
+        if name not in PRESETS:
+            raise argparse.ArgumentTypeError(
+                f"unknown preset {name!r}; choose from {sorted(PRESETS)}"
+            )
+    return names
+
+
 def main() -> None:
     from rvojax.config import PRESETS
 
@@ -175,28 +188,26 @@ def main() -> None:
     parser.add_argument(
         "--then",
         metavar="PRESET[,PRESET...]",
-        default="",
+        type=_preset_list,
+        default=[],
         help="also fine-tune each seed's kept policy with these presets in turn (same "
         "seed, each from the one before) and evaluate each: a multi-phase recipe's spread",
     )
     args = parser.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
-    then = [name for name in args.then.split(",") if name]
-    for name in then:
-        if name not in PRESETS:
-            parser.error(f"--then: unknown preset {name!r}; choose from {presets}")
     out = Path(args.out)
-    recipe = phases(args.preset, then)
+    recipe = phases(args.preset, args.then)
     tables: dict[str, dict[str, dict]] = {label: {} for label, _, _ in recipe}
     training = []
     for seed in seeds:
-        init = None
+        previous: Path | None = None  # the run the phase fine-tunes
         for label, name, suffix in recipe:
             run_dir = out / f"seed-{seed}{suffix}"
-            if not args.skip_training and (init is None or _has_policy(Path(init))):
+            if not args.skip_training and (previous is None or _has_policy(previous)):
+                init = None if previous is None else str(previous)
                 training.append({"phase": label, **train_seed(name, seed, run_dir, init)})
                 print(json.dumps(training[-1]), flush=True)
-            init = str(run_dir)
+            previous = run_dir
             if not _has_policy(run_dir):
                 print(f"{run_dir}: no kept policy, skipped", file=sys.stderr)
                 continue
@@ -209,7 +220,7 @@ def main() -> None:
     print(text)
     record = {
         "preset": args.preset,
-        "then": then,
+        "then": args.then,
         "episodes": args.episodes,
         "training": training,
         "success": tables,
