@@ -14,12 +14,27 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+# The suite is compile-bound: XLA's cheap mode (most optimisation passes off) makes it
+# about 15 % faster on a 2-core CPU; its programs run slower, but most tests run them
+# for milliseconds. Set before JAX reads it, so that subprocesses the tests start
+# inherit it. Results agree with the optimised programs' to float rounding, and every
+# comparison of two runs compares programs compiled the same way. Modules whose
+# programs run long turn it off for themselves (``optimized_compiles``);
+# JAX_DISABLE_MOST_OPTIMIZATIONS=0 turns it off for the whole suite.
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
 
 from rvojax.env import EnvState
+
+# A plugin may have imported JAX before this file: set the mode it read, too.
+jax.config.update(
+    "jax_disable_most_optimizations", os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] == "1"
+)
 
 settings.register_profile(
     "rvojax",
@@ -71,6 +86,23 @@ def pytest_collection_modifyitems(config, items) -> None:
     items.sort(key=lambda item: rank.get(path(item), len(rank)))  # stable: the rest after
     for item in items:
         item.add_marker(pytest.mark.xdist_group(SHARED_UNITS.get(path(item), path(item))))
+
+
+@pytest.fixture(scope="module")
+def optimized_compiles():
+    """XLA's full optimisation for this module's programs (and the subprocesses it
+    starts): for modules whose programs run long enough that the cheap mode costs more
+    than it saves."""
+    before = jax.config.read("jax_disable_most_optimizations")
+    variable = os.environ.get("JAX_DISABLE_MOST_OPTIMIZATIONS")
+    jax.config.update("jax_disable_most_optimizations", False)
+    os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "0"
+    yield
+    jax.config.update("jax_disable_most_optimizations", before)
+    if variable is None:
+        os.environ.pop("JAX_DISABLE_MOST_OPTIMIZATIONS")
+    else:
+        os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = variable
 
 
 @pytest.fixture(scope="session")

@@ -32,6 +32,13 @@ from rvojax.baselines.nh_orca import speed_polygon, trackable_speed, tracking_er
 from rvojax.baselines.orca import Lines, orca_lines  # noqa: E402
 from rvojax.rollout import run_episodes  # noqa: E402
 
+
+@pytest.fixture(scope="module", autouse=True)
+def _optimized(optimized_compiles):
+    """The parity tests compile as the library runs (below): the suite's cheap compile
+    mode off for this module and its no-FMA subprocess."""
+
+
 # The parity tests compile as the library runs (XLA's FMAs matter there, and the
 # float64 trajectories run long enough for optimised code to pay); the other programs
 # run for milliseconds: compiled without LLVM's optimisation passes (the same XLA graph,
