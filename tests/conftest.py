@@ -94,15 +94,11 @@ def optimized_compiles():
     starts): for modules whose programs run long enough that the cheap mode costs more
     than it saves."""
     before = jax.config.read("jax_disable_most_optimizations")
-    variable = os.environ.get("JAX_DISABLE_MOST_OPTIMIZATIONS")
     jax.config.update("jax_disable_most_optimizations", False)
-    os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "0"
-    yield
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("JAX_DISABLE_MOST_OPTIMIZATIONS", "0")
+        yield
     jax.config.update("jax_disable_most_optimizations", before)
-    if variable is None:
-        os.environ.pop("JAX_DISABLE_MOST_OPTIMIZATIONS")
-    else:
-        os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = variable
 
 
 @pytest.fixture(scope="session")

@@ -39,6 +39,11 @@ def _optimized(optimized_compiles):
     mode off for this module and its no-FMA subprocess."""
 
 
+def test_parity_compiles_with_full_optimisation():
+    assert not jax.config.read("jax_disable_most_optimizations")
+    assert os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] == "0"  # the subprocess's
+
+
 # The parity tests compile as the library runs (XLA's FMAs matter there, and the
 # float64 trajectories run long enough for optimised code to pay); the other programs
 # run for milliseconds: compiled without LLVM's optimisation passes (the same XLA graph,
