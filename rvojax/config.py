@@ -230,6 +230,7 @@ class StageConfig:
 
 # The scenarios a validation can run (several of them comma-separated).
 VALIDATION_SCENARIOS = ("circle", "random")
+VALIDATION_CONDITIONS = ("physical", "authors")
 KEPT_POLICIES = ("best", "final")
 
 
@@ -245,6 +246,12 @@ class ValidationConfig:
         number is validated in each scenario and the score is the mean over all the
         settings (results keyed ``"circle 10"``, ``"random 10"``, ... instead of
         ``"10"``), so a fine-tune on mixed scenes keeps no checkpoint that lost one.
+      conditions: ``physical`` (rvojax's simulator), ``authors`` (the rules of the
+        simulator the paper was measured in, :meth:`EnvParams.authors`, and its 9 m
+        random square, as ``eval.py --conditions authors``) or ``physical,authors``:
+        with both, every setting is validated under each (results keyed ``"authors
+        10"``, ``"authors random 10"``, ...) and the score is the mean over all of them,
+        so the kept policy is one that holds under both rules.
       seed: base seed of the validation episodes.
       keep: the policy the run hands over: ``best``, the best-validated moving average
         (kept in ``best/``), or ``final``, the moving average at the end (``final/``;
@@ -258,6 +265,7 @@ class ValidationConfig:
     episodes: int = 50
     robots: tuple[int, ...] = (10, 20)
     scenario: str = "circle"
+    conditions: str = "physical"
     seed: int = 10_007
     keep: str = "best"
 
@@ -271,18 +279,28 @@ class ValidationConfig:
         """The validated scenarios, in the order given."""
         return tuple(self.scenario.split(","))
 
+    @property
+    def condition_names(self) -> tuple[str, ...]:
+        """The validation's simulator rules, in the order given."""
+        return tuple(self.conditions.split(","))
+
     def __post_init__(self) -> None:
         check_range("ValidationConfig", "every", self.every, 0, 10**7, integer=True)
         check_range("ValidationConfig", "episodes", self.episodes, 1, 10**6, integer=True)
-        if not isinstance(self.scenario, str):
-            raise ConfigError(
-                f"ValidationConfig.scenario = {self.scenario!r} must be a string: one of "
-                f"{VALIDATION_SCENARIOS}, or several of them comma-separated"
-            )
-        names = tuple(dict.fromkeys(part.strip() for part in self.scenario.split(",")))
-        for name in names:
-            check_choice("ValidationConfig", "scenario", name, VALIDATION_SCENARIOS)
-        object.__setattr__(self, "scenario", ",".join(names))
+        for field, choices in (
+            ("scenario", VALIDATION_SCENARIOS),
+            ("conditions", VALIDATION_CONDITIONS),
+        ):
+            value = getattr(self, field)
+            if not isinstance(value, str):
+                raise ConfigError(
+                    f"ValidationConfig.{field} = {value!r} must be a string: one of "
+                    f"{choices}, or several of them comma-separated"
+                )
+            names = tuple(dict.fromkeys(part.strip() for part in value.split(",")))
+            for name in names:
+                check_choice("ValidationConfig", field, name, choices)
+            object.__setattr__(self, field, ",".join(names))
         check_range("ValidationConfig", "seed", self.seed, 0, 2**32 - 1, integer=True)
         check_choice("ValidationConfig", "keep", self.keep, KEPT_POLICIES)
         if not all(is_concrete_number(r) for r in self.robots):

@@ -262,6 +262,11 @@ def _lattice_capacity(size: float, min_distance: float) -> int:
     return per_side * per_side
 
 
+# The authors' random test world samples starts and goals in a 9 m square
+# (``policy_test/policy_test_world.yaml``: ``square: [0, 0, 9, 9]``); the paper says 10 m.
+AUTHORS_RANDOM_SIZE = 9.0
+
+
 @dataclasses.dataclass(frozen=True)
 class RandomScenario:
     """Starts and goals uniform in a square, every pair of the ``2N`` points at least

@@ -55,6 +55,7 @@ import numpy as np
 from rvojax.env import HIT_KINDS, EnvParams
 from rvojax.rollout import EpisodeStats
 from rvojax.scenarios import (
+    AUTHORS_RANDOM_SIZE,
     RANDOMISED_CORRIDOR,
     Layout,
     Scenario,
@@ -70,9 +71,6 @@ DEFAULT_ROBOTS = (6, 10, 14, 16, 20)
 DEFAULT_EPISODES = 100
 CONDITIONS = ("physical", "authors")
 DEFAULT_CONDITIONS = CONDITIONS
-# The authors' random test world samples starts and goals in a 9 m square
-# (``policy_test/policy_test_world.yaml``: ``square: [0, 0, 9, 9]``); the paper says 10 m.
-AUTHORS_RANDOM_SIZE = 9.0
 # Fixed per-scenario stream ids for the episode seeds (never reorder: results depend on them).
 SCENARIO_IDS = {"circle": 0, "random": 1, "corridor": 2, "obstacles": 3}
 OTHER_SCENARIO_ID = 99  # user-built scenarios passed to Evaluator.run under another name

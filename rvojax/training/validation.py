@@ -19,23 +19,36 @@ from rvojax.env import EnvParams, NavigationEnv
 from rvojax.networks import NetworkConfig
 from rvojax.policy import PolicyController, make_inference_fn
 from rvojax.rollout import run_episodes
-from rvojax.scenarios import CircleScenario, RandomScenario
+from rvojax.scenarios import AUTHORS_RANDOM_SIZE, CircleScenario, RandomScenario
 
 Results = dict[str, dict[str, float | None]]
 
 
 @functools.lru_cache(maxsize=16)
 def _episodes_program(
-    scenario: str, robots: int, kappa: int, network: NetworkConfig, action_scale: float
+    scenario: str,
+    robots: int,
+    kappa: int,
+    network: NetworkConfig,
+    action_scale: float,
+    conditions: str = "physical",
 ) -> Callable:
     """``run(params, keys) -> EpisodeStats`` of one validation setting, jitted; shared by
-    every validator of the same setting in this process (one compile per setting)."""
+    every validator of the same setting in this process (one compile per setting).
+
+    Under the ``authors`` conditions the episodes follow :meth:`EnvParams.authors` (its
+    own action scale, mu = 1.0, whatever the policy's) with the evaluation's step limit,
+    and the random square is the authors' 9 m, as ``eval.py --conditions authors``."""
     act = make_inference_fn(network)
     env_params = EnvParams.evaluation(action_scale=action_scale)
+    size = RandomScenario().size
+    if conditions == "authors":
+        env_params = EnvParams.authors(max_steps=env_params.max_steps)
+        size = AUTHORS_RANDOM_SIZE
     layout = (
         CircleScenario(num_robots=robots)
         if scenario == "circle"
-        else RandomScenario(num_robots=robots)
+        else RandomScenario(num_robots=robots, size=size)
     )
     env = NavigationEnv(layout, kappa)
 
@@ -52,7 +65,8 @@ def make_validator(config: TrainConfig) -> Callable[[Any], Results]:
     collisions, 300 steps) over the held-out validation seeds; compiled once per setting.
 
     Keys are the robot numbers as strings (``"circle 10"``, ``"random 10"``, ... when
-    ``validation.scenario`` names several scenarios, see :func:`setting_label`);
+    ``validation.scenario`` names several scenarios, ``"authors 10"``, ... when
+    ``validation.conditions`` names several rules; see :func:`setting_label`);
     ``travel_time_mean`` (steps, over successful episodes) is None when no episode
     succeeded; ``avg_speed_mean`` is in m/s."""
     runs = _programs(config)
@@ -92,20 +106,33 @@ def make_population_validator(config: TrainConfig) -> Callable[[Any], list[Resul
     return validate
 
 
-def setting_label(scenarios: tuple[str, ...], scenario: str, robots: int) -> str:
+def setting_label(
+    scenarios: tuple[str, ...],
+    scenario: str,
+    robots: int,
+    conditions: tuple[str, ...] = ("physical",),
+    condition: str = "physical",
+) -> str:
     """The results key of one validation setting: ``"10"`` when one scenario is
-    validated, ``"random 10"`` when several are."""
-    return str(robots) if len(scenarios) == 1 else f"{scenario} {robots}"
+    validated under one set of rules, ``"random 10"`` when several scenarios are,
+    ``"authors 10"`` or ``"authors random 10"`` when several rules are."""
+    parts = [condition] if len(conditions) > 1 else []
+    parts += [scenario] if len(scenarios) > 1 else []
+    return " ".join([*parts, str(robots)])
 
 
 def _programs(config: TrainConfig) -> dict[tuple[str, int], Callable]:
     """``{(label, robots): run(params, keys)}`` of every validation setting of
-    ``config``, scenario by scenario."""
+    ``config``, rules by rules and scenario by scenario."""
     val = config.validation
     return {
-        (setting_label(val.scenarios, scenario, robots), robots): _episodes_program(
-            scenario, robots, config.kappa, config.network, config.env.action_scale
+        (
+            setting_label(val.scenarios, scenario, robots, val.condition_names, condition),
+            robots,
+        ): _episodes_program(
+            scenario, robots, config.kappa, config.network, config.env.action_scale, condition
         )
+        for condition in val.condition_names
         for scenario in val.scenarios
         for robots in val.robots
     }
@@ -113,7 +140,8 @@ def _programs(config: TrainConfig) -> dict[tuple[str, int], Callable]:
 
 def _keys(config: TrainConfig, robots: int) -> jax.Array:
     """The held-out episode keys of the ``robots``-robot validation settings (the same
-    in every scenario: each scenario draws its own layouts from them)."""
+    in every scenario and under both rules: each scenario draws its own layouts from
+    them)."""
     val = config.validation
     return jax.random.split(jax.random.key(val.seed + robots), val.episodes)
 

@@ -1,6 +1,7 @@
-"""Validation during training: a validation over several scenarios scores every setting
-exactly as the one-scenario validations do, under its own keys, and its score is the
-mean over all of them."""
+"""Validation during training: a validation over several scenarios or under both
+simulator rules scores every setting exactly as the one-scenario, one-rules validations
+do, under its own keys, and its score is the mean over all of them; the authors' rules
+are the evaluation's."""
 
 from __future__ import annotations
 
@@ -23,8 +24,10 @@ from rvojax.validation import ConfigError
 DEFAULT, SCENES = load_policy("default"), load_policy("scenes")
 
 
-def config(scenario: str) -> TrainConfig:
-    validation = ValidationConfig(episodes=6, robots=(6,), scenario=scenario, seed=5)
+def config(scenario: str, conditions: str = "physical") -> TrainConfig:
+    validation = ValidationConfig(
+        episodes=6, robots=(6,), scenario=scenario, conditions=conditions, seed=5
+    )
     return TrainConfig(network=DEFAULT.config.network, validation=validation)
 
 
@@ -58,6 +61,60 @@ def test_validation_over_two_scenarios_is_each_scenario_alone():
     assert both["random 6"] == random["6"]
     mean = (circle["6"]["success_rate"] + random["6"]["success_rate"]) / 2
     assert validation_score(both) == pytest.approx(mean)
+
+
+def test_conditions_list_is_normalised_and_checked():
+    assert ValidationConfig().condition_names == ("physical",)
+    both = ValidationConfig(conditions=" authors, physical,authors")
+    assert both.conditions == "authors,physical"
+    assert both.condition_names == ("authors", "physical")
+    with pytest.raises(ConfigError, match=r"ValidationConfig\.conditions.*paper"):
+        ValidationConfig(conditions="physical,paper")
+    with pytest.raises(ConfigError, match=r"ValidationConfig\.conditions"):
+        ValidationConfig(conditions=("physical",))
+
+
+def test_authors_validation_runs_the_evaluations_authors_episodes():
+    """Under ``conditions="authors"`` a setting is the evaluation's authors' setting
+    (its parameters and its 9 m random square) on the validation's own keys."""
+    from rvojax.env import EnvParams, NavigationEnv
+    from rvojax.evaluation import build_scenario, condition_params
+    from rvojax.rollout import run_episodes
+
+    got = make_validator(config("circle,random", "authors"))(DEFAULT.params)
+    keys = jax.random.split(jax.random.key(5 + 6), 6)
+    params = condition_params("authors", EnvParams.evaluation())
+    for scenario in ("circle", "random"):
+        env = NavigationEnv(build_scenario(scenario, 6, "authors"), DEFAULT.config.kappa)
+        run = jax.jit(lambda k, env=env: run_episodes(env, params, DEFAULT.controller, k)[0])
+        stats = jax.device_get(run(keys))
+        want = got[f"{scenario} 6"]
+        assert want["success_rate"] == pytest.approx(float(np.mean(stats.success)))
+        assert want["collision_rate"] == pytest.approx(float(np.mean(stats.collision)))
+        assert want["avg_speed_mean"] == pytest.approx(float(np.mean(stats.mean_speed)))
+
+
+def test_validation_under_two_conditions_is_each_alone():
+    """Both rules together label every setting by its rules and score it as the
+    validation under those rules alone; the score is the mean over all settings."""
+    both = make_validator(config("circle,random", "physical,authors"))(DEFAULT.params)
+    physical = make_validator(config("circle,random"))(DEFAULT.params)
+    authors = make_validator(config("circle,random", "authors"))(DEFAULT.params)
+    assert list(both) == [
+        "physical circle 6",
+        "physical random 6",
+        "authors circle 6",
+        "authors random 6",
+    ]
+    for scenario in ("circle", "random"):
+        assert both[f"physical {scenario} 6"] == physical[f"{scenario} 6"]
+        assert both[f"authors {scenario} 6"] == authors[f"{scenario} 6"]
+    # The rules differ on these episodes (the random square alone moves every layout).
+    assert both["physical random 6"] != both["authors random 6"]
+    alone = [r["success_rate"] for r in (*physical.values(), *authors.values())]
+    assert validation_score(both) == pytest.approx(np.mean(alone))
+    one_scenario = make_validator(config("circle", "authors,physical"))(DEFAULT.params)
+    assert list(one_scenario) == ["authors 6", "physical 6"]
 
 
 def test_score_weighs_every_setting_of_every_scenario_alike():
