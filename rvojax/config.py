@@ -18,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from rvojax.env import EnvParams
+from rvojax.env import CONDITIONS, EnvParams
 from rvojax.networks import NetworkConfig
 from rvojax.ppo import PPOConfig
 from rvojax.reward import RewardParams
@@ -230,7 +230,7 @@ class StageConfig:
 
 # The scenarios a validation can run (several of them comma-separated).
 VALIDATION_SCENARIOS = ("circle", "random")
-VALIDATION_CONDITIONS = ("physical", "authors")
+VALIDATION_CONDITIONS = CONDITIONS
 KEPT_POLICIES = ("best", "final")
 
 

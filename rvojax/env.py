@@ -56,7 +56,7 @@ from rvojax.observation import (
 )
 from rvojax.reward import RewardParams, rvo_reward
 from rvojax.scenarios import Scenario
-from rvojax.validation import ConfigError, check_range
+from rvojax.validation import ConfigError, check_choice, check_range
 
 Array = jax.Array
 
@@ -813,6 +813,24 @@ def stack_params(params: list[EnvParams] | tuple[EnvParams, ...]) -> EnvParams:
         return np.asarray(values, np.float32)
 
     return jax.tree.map(leaf, *params)
+
+
+# The simulator rules a policy is measured under: rvojax's own (``physical``) or those of
+# the simulator the paper was measured in (``authors``, :meth:`EnvParams.authors`).
+CONDITIONS = ("physical", "authors")
+
+
+def condition_params(conditions: str, params: EnvParams) -> EnvParams:
+    """The environment parameters of ``conditions`` for a policy measured physically
+    with ``params``: ``params`` itself, or :meth:`EnvParams.authors` with its step limit.
+
+    Raises:
+      ConfigError: ``conditions`` is not one of :data:`CONDITIONS`.
+    """
+    check_choice("condition_params", "conditions", conditions, CONDITIONS)
+    if conditions == "physical":
+        return params
+    return EnvParams.authors(max_steps=params.max_steps)
 
 
 def conditions_batch(params: EnvParams, num_envs: int, authors_envs: int) -> EnvParams:

@@ -942,3 +942,13 @@ def test_checked_mode_reports_non_finite_actions(scene):
     with pytest.raises(Exception, match="robot 1 got a non-finite action"):
         checked.step_env(KEY, state, nan_1, TRAIN)
     assert "check_actions=True" in repr(checked)
+
+
+def test_condition_params_picks_the_rules():
+    from rvojax.env import condition_params
+
+    train = EnvParams.train()
+    assert condition_params("physical", train) is train
+    assert condition_params("authors", train) == EnvParams.authors(max_steps=train.max_steps)
+    with pytest.raises(ConfigError, match=r"conditions.*paper"):
+        condition_params("paper", train)

@@ -52,7 +52,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rvojax.env import HIT_KINDS, EnvParams
+from rvojax.env import CONDITIONS, HIT_KINDS, EnvParams
+from rvojax.env import condition_params as _condition_params
 from rvojax.rollout import EpisodeStats
 from rvojax.scenarios import (
     AUTHORS_RANDOM_SIZE,
@@ -69,7 +70,6 @@ Array = jax.Array
 DEFAULT_SCENARIOS = ("circle", "random")
 DEFAULT_ROBOTS = (6, 10, 14, 16, 20)
 DEFAULT_EPISODES = 100
-CONDITIONS = ("physical", "authors")
 DEFAULT_CONDITIONS = CONDITIONS
 # Fixed per-scenario stream ids for the episode seeds (never reorder: results depend on them).
 SCENARIO_IDS = {"circle": 0, "random": 1, "corridor": 2, "obstacles": 3}
@@ -169,11 +169,9 @@ def check_conditions(conditions: tuple[str, ...]) -> tuple[str, ...]:
 
 def condition_params(conditions: str, params: EnvParams) -> EnvParams:
     """The environment parameters of ``conditions`` for a policy evaluated physically
-    with ``params``: ``params`` itself, or :meth:`EnvParams.authors` with its step limit."""
-    if conditions == "physical":
-        return params
+    with ``params`` (:func:`rvojax.env.condition_params`, the evaluation's error)."""
     check_conditions((conditions,))
-    return EnvParams.authors(max_steps=params.max_steps)
+    return _condition_params(conditions, params)
 
 
 def build_scenario(name: str, robots: int, conditions: str = "physical") -> Scenario:

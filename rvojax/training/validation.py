@@ -15,7 +15,7 @@ import jax
 import numpy as np
 
 from rvojax.config import TrainConfig
-from rvojax.env import EnvParams, NavigationEnv
+from rvojax.env import EnvParams, NavigationEnv, condition_params
 from rvojax.networks import NetworkConfig
 from rvojax.policy import PolicyController, make_inference_fn
 from rvojax.rollout import run_episodes
@@ -31,7 +31,7 @@ def _episodes_program(
     kappa: int,
     network: NetworkConfig,
     action_scale: float,
-    conditions: str = "physical",
+    conditions: str,
 ) -> Callable:
     """``run(params, keys) -> EpisodeStats`` of one validation setting, jitted; shared by
     every validator of the same setting in this process (one compile per setting).
@@ -40,15 +40,12 @@ def _episodes_program(
     own action scale, mu = 1.0, whatever the policy's) with the evaluation's step limit,
     and the random square is the authors' 9 m, as ``eval.py --conditions authors``."""
     act = make_inference_fn(network)
-    env_params = EnvParams.evaluation(action_scale=action_scale)
-    size = RandomScenario().size
-    if conditions == "authors":
-        env_params = EnvParams.authors(max_steps=env_params.max_steps)
-        size = AUTHORS_RANDOM_SIZE
+    env_params = condition_params(conditions, EnvParams.evaluation(action_scale=action_scale))
+    square = {"size": AUTHORS_RANDOM_SIZE} if conditions == "authors" else {}
     layout = (
         CircleScenario(num_robots=robots)
         if scenario == "circle"
-        else RandomScenario(num_robots=robots, size=size)
+        else RandomScenario(num_robots=robots, **square)
     )
     env = NavigationEnv(layout, kappa)
 
@@ -110,8 +107,8 @@ def setting_label(
     scenarios: tuple[str, ...],
     scenario: str,
     robots: int,
-    conditions: tuple[str, ...] = ("physical",),
-    condition: str = "physical",
+    conditions: tuple[str, ...],
+    condition: str,
 ) -> str:
     """The results key of one validation setting: ``"10"`` when one scenario is
     validated under one set of rules, ``"random 10"`` when several scenarios are,
