@@ -14,11 +14,14 @@ command between two directions on alternate steps while it turns in place), *sta
 (neither moved nor turned) or *moving*, and counts those with a parked robot within
 1.2 m ahead toward the goal (within 45 degrees), the stalled ones (dithering or standing)
 with two or more parked robots within 1.2 m, their median distance to the nearest
-parked robot, and the mean reward per step over that window of the stalled and of the
-moving ones.
+parked robot, how many of them had their goal walled off (every way to it passes
+closer to a parked robot, a static disc or a wall than the robot's cone radius ``R_c``
+allows, or than its body does: the protocol counts only body contact) and the mean
+reward per step over that window of the stalled and of the moving ones.
 
     python benchmarks/failure_analysis.py                          # default, circle, 20 robots
     python benchmarks/failure_analysis.py --policy orca --scenario random --robots 14
+    python benchmarks/failure_analysis.py --policy refined --scenario corridor --robots 10
     python benchmarks/failure_analysis.py --safety-margin 0.3      # an evaluation probe
 """
 
@@ -30,6 +33,7 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy import ndimage
 
 from rvojax.env import NavigationEnv
 from rvojax.evaluation import build_scenario, episode_keys, resolve_policy
@@ -87,6 +91,56 @@ def first_contacts(
     return events
 
 
+# Cell size of the free-space grid of :func:`walled_off` (m).
+GRID_M = 0.02
+
+
+def walled_off(
+    start: np.ndarray,
+    goal: np.ndarray,
+    parked: np.ndarray,
+    discs: np.ndarray,
+    segments: np.ndarray,
+    clearance: float,
+    body: float = 0.2,
+) -> bool | None:
+    """Whether every way from ``start`` to ``goal`` passes within ``clearance`` of a
+    parked robot's body, a static disc or a wall: the free space around them, a grid of
+    :data:`GRID_M`, holds the two points in different connected parts.
+
+    Args:
+      start, goal: ``(2,)`` the robot's position and goal (m).
+      parked: ``(P, 2)`` centres of the parked robots (bodies of radius ``body``).
+      discs: ``(M, 3)`` static discs ``[x, y, radius]``.
+      segments: ``(S, 2, 2)`` walls.
+      clearance: the robot's own radius in the test (m): ``R_c`` for its cones, the
+        body radius for true contact.
+
+    Returns:
+      True or False; None when ``start`` itself lies inside that clearance (no way out
+      without it).
+    """
+    points = np.concatenate([start[None], goal[None], parked.reshape(-1, 2)])
+    lo, hi = points.min(axis=0) - 1.5, points.max(axis=0) + 1.5
+    xs = np.arange(lo[0], hi[0], GRID_M)
+    ys = np.arange(lo[1], hi[1], GRID_M)
+    cells = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1)  # (X, Y, 2)
+    blocked = np.zeros(cells.shape[:2], bool)
+    for c in parked:
+        blocked |= np.linalg.norm(cells - c, axis=-1) < clearance + body
+    for x, y, r in discs:
+        blocked |= np.linalg.norm(cells - (x, y), axis=-1) < clearance + r
+    for a, b in segments:
+        ab = b - a
+        t = np.clip(((cells - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
+        blocked |= np.linalg.norm(cells - (a + t[..., None] * ab), axis=-1) < clearance
+    labels, _ = ndimage.label(~blocked)
+    at = lambda p: labels[tuple(np.round((p - lo) / GRID_M).astype(int))]
+    if at(start) == 0:
+        return None
+    return bool(at(start) != at(goal))
+
+
 # "Near" a robot: within this distance of its centre (m).
 NEAR_M = 1.2
 
@@ -98,6 +152,8 @@ def stalled_robots(
     timed_out: np.ndarray,
     arrival_step: np.ndarray,
     reward: np.ndarray,
+    obstacles: tuple[np.ndarray, np.ndarray] | None = None,
+    cone_radius: float = 0.4,
     window: int = 100,
 ) -> dict[str, int | float | None]:
     """How the robots short of their goals at a timeout spent the last ``window`` steps.
@@ -109,6 +165,9 @@ def stalled_robots(
       timed_out: ``(E,)`` episodes that hit the step limit without a collision.
       arrival_step: ``(E, N)`` arrival step (0: never arrived).
       reward: ``(T, E, N)`` reward of step ``t``.
+      obstacles: ``(discs (E, M, 3), segments (E, S, 2, 2))`` of the real static discs
+        and walls, or None (none).
+      cone_radius: the robot's ``R_c`` (body + safety margin) in its observation (m).
     """
     short = timed_out[:, None] & (arrival_step == 0)  # (E, N)
     final = positions[:, -1]  # (E, N, 2)
@@ -131,6 +190,17 @@ def stalled_robots(
     per_step = reward[-window:].mean(axis=0)  # (E, N)
     stalled = short & ~moved
 
+    walled = {"cones": 0, "body": 0}
+    for e, i in np.argwhere(stalled):
+        discs, segments = (
+            (np.zeros((0, 3)), np.zeros((0, 2, 2)))
+            if obstacles is None
+            else (obstacles[0][e], obstacles[1][e])
+        )
+        for name, clearance in (("cones", cone_radius), ("body", 0.2)):
+            args = (final[e, i], goal[e, i], final[e][arrival_step[e] > 0], discs, segments)
+            walled[name] += walled_off(*args, clearance) is True
+
     def over(values: np.ndarray, mask: np.ndarray, stat, digits: int) -> float | None:
         return round(float(stat(values[mask])), digits) if np.any(mask) else None
 
@@ -141,6 +211,8 @@ def stalled_robots(
         parked_robot_ahead=int(np.sum(short & ahead)),
         stalled_beside_two_parked=int(np.sum(stalled & beside_two)),
         stalled_median_nearest_parked_m=over(nearest, stalled, np.median, 2),
+        stalled_walled_off_by_cones=walled["cones"],
+        stalled_walled_off_by_bodies=walled["body"],
         stalled_reward_per_step=over(per_step, stalled, np.mean, 3),
         moving_reward_per_step=over(per_step, short & moved, np.mean, 3),
     )
@@ -149,7 +221,9 @@ def stalled_robots(
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", default="default", help="as eval.py --policy (one name)")
-    parser.add_argument("--scenario", default="circle", help="circle or random")
+    parser.add_argument(
+        "--scenario", default="circle", help="circle, random, corridor or obstacles"
+    )
     parser.add_argument("--robots", type=int, default=20, help="robots per episode")
     parser.add_argument("--episodes", type=int, default=100, help="episodes (protocol: 100)")
     parser.add_argument("--seed", type=int, default=0, help="episode seed (eval.py's --seed)")
@@ -194,10 +268,20 @@ def main() -> None:
             return (obs, new_state), (*jax.vmap(seen)(state), reward)
 
         _, out = jax.lax.scan(one_step, (obs, state), jnp.arange(params.max_steps))
-        return out, state.goal
+        return out, state
 
     stats, positions = jax.device_get(jax.jit(run)(keys))
-    (rank, inverse_time, heading, reward), goal = jax.device_get(jax.jit(observed)(keys))
+    (rank, inverse_time, heading, reward), start = jax.device_get(jax.jit(observed)(keys))
+    # Masked-out obstacles go far away, where no grid of walled_off reaches.
+    far = np.float32(1e6)
+    discs = np.concatenate(
+        [
+            np.where(start.disc_mask[..., None], start.disc_position, far),
+            start.disc_radius[..., None],
+        ],
+        axis=-1,
+    )
+    segments = np.where(start.segment_mask[..., None, None], start.segment, far)
     contact = 2 * scenario.body_radius + params.collision_margin
     events = first_contacts(
         np.asarray(positions),
@@ -213,10 +297,12 @@ def main() -> None:
     stalled = stalled_robots(
         np.asarray(positions),
         np.asarray(heading),
-        np.asarray(goal),
+        np.asarray(start.goal),
         timed_out,
         np.asarray(stats.arrival_step),
         np.asarray(reward),
+        (discs, segments),
+        scenario.body_radius + params.safety_margin,
     )
     median = lambda key: float(np.median([e[key] for e in events])) if events else None
     print(
