@@ -270,12 +270,29 @@ def _run_legs(session: Session, start: _Start) -> TrainResult:
     """The legs from ``start`` on, then the final policy (also at an early stop)."""
     try:
         try:
-            train_state, learner, stopped = _walk_legs(session, start), session.chosen, False
+            if _limit_reached(session):  # resumed at or past --max-iterations: train nothing
+                (train_state, learner), stopped = _restored(session, start), True
+            else:
+                train_state, learner, stopped = _walk_legs(session, start), session.chosen, False
         except StopRun as stop:
             train_state, learner, stopped = stop.runner.train_state, stop.candidate, True
         return _finish(session, train_state, learner, stopped)
     except RunWriteError as error:
         raise session.write_failed(error) from error
+
+
+def _limit_reached(session: Session) -> bool:
+    """Whether an unfinished run already stands at its iteration limit."""
+    limit, progress = session.max_iterations, session.progress
+    unfinished = progress.leg < len(session.config.legs)
+    return limit is not None and unfinished and progress.iteration >= limit
+
+
+def _restored(session: Session, start: _Start) -> tuple[TrainState, int]:
+    """The resumed learner's state and index, as the checkpoint holds them."""
+    leg = _saved_leg(session.config, session.progress)
+    state = start.runner.train_state if start.runner is not None else start.train_state
+    return state, selection.learner_of(leg, session.chosen)
 
 
 def _walk_legs(session: Session, start: _Start) -> TrainState:
