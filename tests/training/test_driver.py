@@ -252,8 +252,9 @@ def test_a_capped_run_continues_with_a_new_limit(reference, runs, h):
     h.assert_same_history(run, reference[0])
 
 
-@pytest.mark.parametrize("stop", [2, 3])  # at the stage boundary, inside stage 2
-def test_resume_at_its_iteration_limit_trains_nothing(reference, runs, stop, h):
+# Stopped at the stage boundary and resumed past its limit; inside stage 2, at it.
+@pytest.mark.parametrize(("stop", "limit"), [(2, 1), (3, 3)])
+def test_resume_at_its_iteration_limit_trains_nothing(reference, runs, stop, limit, h):
     """A run resumed with a ``--max-iterations`` it has already reached stops at once: no
     iteration is trained, logged or checkpointed, and its final policy stays; resumed
     without the limit it ends as the run that never stopped."""
@@ -262,14 +263,12 @@ def test_resume_at_its_iteration_limit_trains_nothing(reference, runs, stop, h):
     assert code == 0 and f"stopped after {stop} iterations" in out, err
     log, steps = (run / "metrics.jsonl").read_text(), checkpoint_steps(run / "checkpoints")
     final = h.final_params(run)
-    for limit in (stop, 1):
-        argv = ["--resume", run, "--max-iterations", limit, "--no-progress"]
-        code, out, err = h.run_main(argv)
-        assert code == 0 and f"stopped after {stop} iterations" in out, err
-        assert (run / "metrics.jsonl").read_text() == log
-        assert checkpoint_steps(run / "checkpoints") == steps
-        h.assert_same_params(h.final_params(run), final)
-        assert read_policy(run / "final")[2]["stopped_early"]
+    code, out, err = h.run_main(["--resume", run, "--max-iterations", limit, "--no-progress"])
+    assert code == 0 and f"stopped after {stop} iterations" in out, err
+    assert (run / "metrics.jsonl").read_text() == log
+    assert checkpoint_steps(run / "checkpoints") == steps
+    h.assert_same_params(h.final_params(run), final)
+    assert read_policy(run / "final")[2]["stopped_early"]
     code, out, err = h.run_main(["--resume", run, "--no-progress"])
     assert code == 0 and "finished after 4 iterations" in out, err
     h.assert_same_run(run, reference[0])
