@@ -14,9 +14,10 @@ command between two directions on alternate steps while it turns in place), *sta
 (neither moved nor turned) or *moving*, and counts those with a parked robot within
 1.2 m ahead toward the goal (within 45 degrees), the stalled ones (dithering or standing)
 with two or more parked robots within 1.2 m, their median distance to the nearest
-parked robot, how many of them had their goal walled off (every way to it passes
-closer to a parked robot, a static disc or a wall than the robot's cone radius ``R_c``
-allows, or than its body does: the protocol counts only body contact) and the mean
+parked robot, how many of them had their goal walled off (every way to it near the
+scene, not round the outside of a corridor, passes closer to a parked robot, a static
+disc or a wall than the robot's cone radius ``R_c`` allows, or than its body does: the
+protocol counts only body contact) and the mean
 reward per step over that window of the stalled and of the moving ones.
 
     python benchmarks/failure_analysis.py                          # default, circle, 20 robots
@@ -106,7 +107,9 @@ def walled_off(
 ) -> bool | None:
     """Whether every way from ``start`` to ``goal`` passes within ``clearance`` of a
     parked robot's body, a static disc or a wall: the free space around them, a grid of
-    :data:`GRID_M`, holds the two points in different connected parts.
+    :data:`GRID_M`, holds the two points in different connected parts. The grid covers
+    the box of the two points and the parked robots grown by 1.5 m, so a detour out of
+    a corridor's end and round the outside of its walls does not count as a way.
 
     Args:
       start, goal: ``(2,)`` the robot's position and goal (m).
