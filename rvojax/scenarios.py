@@ -956,5 +956,16 @@ def make_scenario(name: str, num_robots: int, **kwargs) -> Scenario:
     return SCENARIOS[name](num_robots=num_robots, **kwargs)
 
 
+def protocol_scenario(name: str, num_robots: int, conditions: str = "physical") -> Scenario:
+    """The evaluation protocol's scenario ``name`` (docs/method.md section 7): the
+    randomised corridor, and under the ``authors`` conditions the authors' 9 m random
+    square (:data:`AUTHORS_RANDOM_SIZE`) for the random and obstacle scenes. The
+    evaluation and the trainer's validation build their episodes with it."""
+    options: dict[str, Any] = dict(RANDOMISED_CORRIDOR) if name == "corridor" else {}
+    if conditions == "authors" and name in ("random", "obstacles"):
+        options["size"] = AUTHORS_RANDOM_SIZE
+    return make_scenario(name, num_robots, **options)
+
+
 def scenario_names() -> Sequence[str]:
     return tuple(SCENARIOS)

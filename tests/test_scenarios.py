@@ -22,7 +22,7 @@ from rvojax import (
     RandomScenario,
     make_scenario,
 )
-from rvojax.scenarios import Layout, make_layout, scenario_names
+from rvojax.scenarios import Layout, make_layout, protocol_scenario, scenario_names
 
 # These programs run for milliseconds: compile them without LLVM's optimisation passes
 # (the same XLA graph, about half the compile time).
@@ -451,6 +451,18 @@ def test_make_scenario():
     assert isinstance(scen, RandomScenario) and scen.num_robots == 7 and scen.size == 12.0
     with pytest.raises(ConfigError, match="unknown scenario"):
         make_scenario("maze", 4)
+
+
+def test_protocol_scenario():
+    # The paper's 10 m square, the authors' 9 m one under their rules; the corridor
+    # randomised under both; the circle unchanged.
+    assert protocol_scenario("random", 10) == RandomScenario(num_robots=10, size=10.0)
+    assert protocol_scenario("random", 10, "authors") == RandomScenario(num_robots=10, size=9.0)
+    assert protocol_scenario("obstacles", 6, "authors") == make_scenario("obstacles", 6, size=9.0)
+    for conditions in ("physical", "authors"):
+        corridor = protocol_scenario("corridor", 8, conditions)
+        assert corridor == CorridorScenario(8, position_jitter=0.15, shuffle_goals=True)
+        assert protocol_scenario("circle", 6, conditions) == make_scenario("circle", 6)
 
 
 def test_layout_start_touching_obstacle_raises():

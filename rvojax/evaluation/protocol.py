@@ -55,14 +55,7 @@ import numpy as np
 from rvojax.env import CONDITIONS, HIT_KINDS, EnvParams
 from rvojax.env import condition_params as _condition_params
 from rvojax.rollout import EpisodeStats
-from rvojax.scenarios import (
-    AUTHORS_RANDOM_SIZE,
-    RANDOMISED_CORRIDOR,
-    Layout,
-    Scenario,
-    make_scenario,
-    scenario_names,
-)
+from rvojax.scenarios import Layout, Scenario, protocol_scenario, scenario_names
 from rvojax.validation import ConfigError
 
 Array = jax.Array
@@ -181,11 +174,8 @@ def build_scenario(name: str, robots: int, conditions: str = "physical") -> Scen
         raise EvaluationError(
             f"unknown scenario {name!r}; choose from {', '.join(scenario_names())}"
         )
-    options: dict[str, Any] = dict(RANDOMISED_CORRIDOR) if name == "corridor" else {}
-    if conditions == "authors" and name in ("random", "obstacles"):
-        options["size"] = AUTHORS_RANDOM_SIZE
     try:
-        return make_scenario(name, robots, **options)
+        return protocol_scenario(name, robots, conditions)
     except ConfigError as error:
         raise EvaluationError(f"infeasible setting ({name}, {robots} robots): {error}") from error
 

@@ -19,7 +19,7 @@ from rvojax.env import EnvParams, NavigationEnv, condition_params
 from rvojax.networks import NetworkConfig
 from rvojax.policy import PolicyController, make_inference_fn
 from rvojax.rollout import run_episodes
-from rvojax.scenarios import AUTHORS_RANDOM_SIZE, CircleScenario, RandomScenario
+from rvojax.scenarios import protocol_scenario
 
 Results = dict[str, dict[str, float | None]]
 
@@ -41,13 +41,7 @@ def _episodes_program(
     and the random square is the authors' 9 m, as ``eval.py --conditions authors``."""
     act = make_inference_fn(network)
     env_params = condition_params(conditions, EnvParams.evaluation(action_scale=action_scale))
-    square = {"size": AUTHORS_RANDOM_SIZE} if conditions == "authors" else {}
-    layout = (
-        CircleScenario(num_robots=robots)
-        if scenario == "circle"
-        else RandomScenario(num_robots=robots, **square)
-    )
-    env = NavigationEnv(layout, kappa)
+    env = NavigationEnv(protocol_scenario(scenario, robots, conditions), kappa)
 
     def run(params, keys):
         controller = PolicyController(act, params, "validation")
