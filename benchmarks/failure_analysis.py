@@ -102,46 +102,47 @@ def walled_off(
     parked: np.ndarray,
     discs: np.ndarray,
     segments: np.ndarray,
-    clearance: float,
+    clearances: tuple[float, ...],
     body: float = 0.2,
-) -> bool | None:
-    """Whether every way from ``start`` to ``goal`` passes within ``clearance`` of a
-    parked robot's body, a static disc or a wall: the free space around them, a grid of
-    :data:`GRID_M`, holds the two points in different connected parts. The grid covers
-    the box of the two points and the parked robots grown by 1.5 m, so a detour out of
-    a corridor's end and round the outside of its walls does not count as a way.
+) -> tuple[bool | None, ...]:
+    """For each clearance, whether every way from ``start`` to ``goal`` passes within it
+    of a parked robot's body, a static disc or a wall: the free space around them, a
+    grid of :data:`GRID_M`, holds the two points in different connected parts. The grid
+    covers the box of the two points and the parked robots grown by 1.5 m, so a detour
+    out of a corridor's end and round the outside of its walls does not count as a way.
 
     Args:
       start, goal: ``(2,)`` the robot's position and goal (m).
       parked: ``(P, 2)`` centres of the parked robots (bodies of radius ``body``).
       discs: ``(M, 3)`` static discs ``[x, y, radius]``.
       segments: ``(S, 2, 2)`` walls.
-      clearance: the robot's own radius in the test (m): ``R_c`` for its cones, the
-        body radius for true contact.
+      clearances: the robot's own radii to test (m): ``R_c`` for its cones, the body
+        radius for true contact.
 
     Returns:
-      True or False; None when ``start`` itself lies inside that clearance (no way out
-      without it).
+      One entry per clearance: True or False; None when ``start`` itself lies inside
+      that clearance (no way out without it).
     """
     points = np.concatenate([start[None], goal[None], parked.reshape(-1, 2)])
     lo, hi = points.min(axis=0) - 1.5, points.max(axis=0) + 1.5
     xs = np.arange(lo[0], hi[0], GRID_M)
     ys = np.arange(lo[1], hi[1], GRID_M)
     cells = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1)  # (X, Y, 2)
-    blocked = np.zeros(cells.shape[:2], bool)
-    for c in parked:
-        blocked |= np.linalg.norm(cells - c, axis=-1) < clearance + body
-    for x, y, r in discs:
-        blocked |= np.linalg.norm(cells - (x, y), axis=-1) < clearance + r
+    # Each cell's distance to the nearest obstacle surface (m).
+    gap = np.full(cells.shape[:2], np.inf)
+    for centre, radius in [*((c, body) for c in parked), *((d[:2], d[2]) for d in discs)]:
+        gap = np.minimum(gap, np.linalg.norm(cells - centre, axis=-1) - radius)
     for a, b in segments:
         ab = b - a
         t = np.clip(((cells - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
-        blocked |= np.linalg.norm(cells - (a + t[..., None] * ab), axis=-1) < clearance
-    labels, _ = ndimage.label(~blocked)
-    at = lambda p: labels[tuple(np.round((p - lo) / GRID_M).astype(int))]
-    if at(start) == 0:
-        return None
-    return bool(at(start) != at(goal))
+        gap = np.minimum(gap, np.linalg.norm(cells - (a + t[..., None] * ab), axis=-1))
+    cell = lambda p: tuple(np.round((p - lo) / GRID_M).astype(int))
+    answers = []
+    for clearance in clearances:
+        labels, _ = ndimage.label(gap >= clearance)
+        here, there = labels[cell(start)], labels[cell(goal)]
+        answers.append(None if here == 0 else bool(here != there))
+    return tuple(answers)
 
 
 # "Near" a robot: within this distance of its centre (m).
@@ -155,7 +156,7 @@ def stalled_robots(
     timed_out: np.ndarray,
     arrival_step: np.ndarray,
     reward: np.ndarray,
-    obstacles: tuple[np.ndarray, np.ndarray] | None = None,
+    obstacles: list[tuple[np.ndarray, np.ndarray]] | None = None,
     cone_radius: float = 0.4,
     window: int = 100,
 ) -> dict[str, int | float | None]:
@@ -168,8 +169,8 @@ def stalled_robots(
       timed_out: ``(E,)`` episodes that hit the step limit without a collision.
       arrival_step: ``(E, N)`` arrival step (0: never arrived).
       reward: ``(T, E, N)`` reward of step ``t``.
-      obstacles: ``(discs (E, M, 3), segments (E, S, 2, 2))`` of the real static discs
-        and walls, or None (none).
+      obstacles: per episode ``(discs (M, 3), segments (S, 2, 2))``, its static discs
+        ``[x, y, radius]`` and walls, or None (none).
       cone_radius: the robot's ``R_c`` (body + safety margin) in its observation (m).
     """
     short = timed_out[:, None] & (arrival_step == 0)  # (E, N)
@@ -193,16 +194,16 @@ def stalled_robots(
     per_step = reward[-window:].mean(axis=0)  # (E, N)
     stalled = short & ~moved
 
-    walled = {"cones": 0, "body": 0}
+    walled = np.zeros(2, int)  # by the cones, by the bodies
     for e, i in np.argwhere(stalled):
         discs, segments = (
-            (np.zeros((0, 3)), np.zeros((0, 2, 2)))
-            if obstacles is None
-            else (obstacles[0][e], obstacles[1][e])
+            (np.zeros((0, 3)), np.zeros((0, 2, 2))) if obstacles is None else obstacles[e]
         )
-        for name, clearance in (("cones", cone_radius), ("body", 0.2)):
-            args = (final[e, i], goal[e, i], final[e][arrival_step[e] > 0], discs, segments)
-            walled[name] += walled_off(*args, clearance) is True
+        parked_here = final[e][arrival_step[e] > 0]
+        answers = walled_off(
+            final[e, i], goal[e, i], parked_here, discs, segments, (cone_radius, 0.2)
+        )
+        walled += [answer is True for answer in answers]
 
     def over(values: np.ndarray, mask: np.ndarray, stat, digits: int) -> float | None:
         return round(float(stat(values[mask])), digits) if np.any(mask) else None
@@ -214,8 +215,8 @@ def stalled_robots(
         parked_robot_ahead=int(np.sum(short & ahead)),
         stalled_beside_two_parked=int(np.sum(stalled & beside_two)),
         stalled_median_nearest_parked_m=over(nearest, stalled, np.median, 2),
-        stalled_walled_off_by_cones=walled["cones"],
-        stalled_walled_off_by_bodies=walled["body"],
+        stalled_walled_off_by_cones=int(walled[0]),
+        stalled_walled_off_by_bodies=int(walled[1]),
         stalled_reward_per_step=over(per_step, stalled, np.mean, 3),
         moving_reward_per_step=over(per_step, short & moved, np.mean, 3),
     )
@@ -275,16 +276,11 @@ def main() -> None:
 
     stats, positions = jax.device_get(jax.jit(run)(keys))
     (rank, inverse_time, heading, reward), start = jax.device_get(jax.jit(observed)(keys))
-    # Masked-out obstacles go far away, where no grid of walled_off reaches.
-    far = np.float32(1e6)
-    discs = np.concatenate(
-        [
-            np.where(start.disc_mask[..., None], start.disc_position, far),
-            start.disc_radius[..., None],
-        ],
-        axis=-1,
-    )
-    segments = np.where(start.segment_mask[..., None, None], start.segment, far)
+    discs = np.concatenate([start.disc_position, start.disc_radius[..., None]], axis=-1)
+    obstacles = [
+        (discs[e][start.disc_mask[e]], start.segment[e][start.segment_mask[e]])
+        for e in range(len(discs))
+    ]
     contact = 2 * scenario.body_radius + params.collision_margin
     events = first_contacts(
         np.asarray(positions),
@@ -304,7 +300,7 @@ def main() -> None:
         timed_out,
         np.asarray(stats.arrival_step),
         np.asarray(reward),
-        (discs, segments),
+        obstacles,
         scenario.body_radius + params.safety_margin,
     )
     median = lambda key: float(np.median([e[key] for e in events])) if events else None
