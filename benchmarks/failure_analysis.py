@@ -10,8 +10,10 @@ robot was among its ``kappa`` fed neighbours, ranked most dangerous, and whether
 velocity it had commanded lay inside that robot's cone (``r_e > 0``). For the episodes
 that ran out of time it classifies every robot still short of its goal by its last 100
 steps: *dithering* (it turned but moved less than 5 cm: a mean policy flipping its
-command between two directions on alternate steps while it turns in place), *standing*
-(neither moved nor turned) or *moving*, and counts those with a parked robot within
+command between two directions on alternate steps while it turns in place; it *flips on
+r_e* when the neighbours its ``r_e`` flags alternate with the same period, the previous
+command that ``r_e`` judges going into a cone and out of it), *standing* (neither moved
+nor turned) or *moving*, and counts those with a parked robot within
 1.2 m ahead toward the goal (within 45 degrees), the stalled ones (dithering or standing)
 with two or more parked robots within 1.2 m, their median distance to the nearest
 parked robot, how many of them had their goal walled off (every way to it near the
@@ -159,6 +161,7 @@ def stalled_robots(
     obstacles: list[tuple[np.ndarray, np.ndarray]] | None = None,
     cone_radius: float = 0.4,
     window: int = 100,
+    inverse_time: np.ndarray | None = None,
 ) -> dict[str, int | float | None]:
     """How the robots short of their goals at a timeout spent the last ``window`` steps.
 
@@ -172,6 +175,11 @@ def stalled_robots(
       obstacles: per episode ``(discs (M, 3), segments (S, 2, 2))``, its static discs
         ``[x, y, radius]`` and walls, or None (none).
       cone_radius: the robot's ``R_c`` (body + safety margin) in its observation (m).
+      inverse_time: ``(T, E, N, N)`` the ``r_e`` each robot observed of every other
+        before step ``t``, or None. A dithering robot *flips on r_e* when on most steps
+        of the window the robots its ``r_e`` flags (``> 0``) differ from the step
+        before and equal those two steps before: its previous command, which ``r_e``
+        judges, alternates into a cone and out of it.
     """
     short = timed_out[:, None] & (arrival_step == 0)  # (E, N)
     final = positions[:, -1]  # (E, N, 2)
@@ -208,8 +216,16 @@ def stalled_robots(
     def over(values: np.ndarray, mask: np.ndarray, stat, digits: int) -> float | None:
         return round(float(stat(values[mask])), digits) if np.any(mask) else None
 
+    flips = None
+    if inverse_time is not None:
+        flagged = inverse_time[-window:] > 0  # (W, E, N, N)
+        changed = np.any(flagged[1:-1] != flagged[:-2], axis=-1)
+        back = np.all(flagged[2:] == flagged[:-2], axis=-1)
+        flips = int(np.sum(stalled & turned & (np.mean(changed & back, axis=0) > 0.5)))
+
     return dict(
         dithering=int(np.sum(stalled & turned)),
+        dithering_flipping_on_r_e=flips,
         standing=int(np.sum(stalled & ~turned)),
         moving=int(np.sum(short & moved)),
         parked_robot_ahead=int(np.sum(short & ahead)),
@@ -302,6 +318,7 @@ def main() -> None:
         np.asarray(reward),
         obstacles,
         scenario.body_radius + params.safety_margin,
+        inverse_time=np.asarray(inverse_time),
     )
     median = lambda key: float(np.median([e[key] for e in events])) if events else None
     print(

@@ -18,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from rvojax.env import CONDITIONS, EnvParams
+from rvojax.env import CONDITIONS, POLICY_FIELDS, EnvParams
 from rvojax.networks import NetworkConfig
 from rvojax.ppo import PPOConfig
 from rvojax.reward import RewardParams
@@ -456,12 +456,13 @@ class TrainConfig:
                 f"TrainConfig.stages[0].restart_schedule must be 0 (the first stage always "
                 f"starts a fresh learner on ppo.total_iterations), got {stage.restart_schedule}"
             )
-        if stage.env is not None and stage.env.action_scale != self.env.action_scale:
-            raise ConfigError(
-                f"TrainConfig.stages[{index}].env.action_scale must equal "
-                f"TrainConfig.env.action_scale ({self.env.action_scale}), got "
-                f"{stage.env.action_scale}: the policy is evaluated with one mu"
-            )
+        for name in POLICY_FIELDS:
+            if stage.env is not None and getattr(stage.env, name) != getattr(self.env, name):
+                raise ConfigError(
+                    f"TrainConfig.stages[{index}].env.{name} must equal "
+                    f"TrainConfig.env.{name} ({getattr(self.env, name)}), got "
+                    f"{getattr(stage.env, name)}: the policy is evaluated with one value"
+                )
         num_envs = stage.ppo(self.ppo).num_envs
         if stage.authors_envs > num_envs:
             raise ConfigError(
@@ -737,6 +738,30 @@ def refined_config(**overrides: Any) -> TrainConfig:
     return dataclasses.replace(scenes, **values)
 
 
+def steady_config(**overrides: Any) -> TrainConfig:
+    """Fine-tune the shipped ``refined`` policy with its observation judging its velocity
+    (``EnvParams.observation_judges_velocity``): one stage of the ``refined`` recipe, 400
+    iterations on the same mixture, batch and rate schedule, handing over its final
+    policy. Without the switch the observation's ``r_e`` judges the policy's own previous
+    command, and beside parked robots the deterministic mean cycles on it, turning in
+    place until the episode times out (docs/method.md section 3).
+    """
+    refined = refined_config()
+    env = refined.env.replace(observation_judges_velocity=True)
+    first = refined.stages[0]
+    stage = dataclasses.replace(
+        first, env=first.env_params(refined.env).replace(observation_judges_velocity=True)
+    )
+    values: dict[str, Any] = dict(
+        name="steady",
+        init_policy="refined",
+        env=env,
+        stages=(stage,),
+    )
+    values.update(overrides)
+    return dataclasses.replace(refined, **values)
+
+
 def paper_config(**overrides: Any) -> TrainConfig:
     """The authors' setting: paper-sized network, full-batch PPO with their learning
     rates and iteration counts, 4 robots for 250 epochs then 10 robots for 1500."""
@@ -782,6 +807,7 @@ PRESETS = {
     "refined": refined_config,
     "scenes": scenes_config,
     "smoke": smoke_config,
+    "steady": steady_config,
 }
 
 # One line per preset for ``train.py --help``; a test keeps it in step with PRESETS.
@@ -792,6 +818,7 @@ PRESET_SUMMARIES = {
     "refined": "the shipped scenes policy fine-tuned twice more, handing over its final policy",
     "scenes": "the shipped default fine-tuned on random, corridor and obstacle scenes",
     "smoke": "seconds, for testing",
+    "steady": "the shipped refined policy fine-tuned observing its velocity, not its last command",
 }
 
 

@@ -70,6 +70,9 @@ AUTHORS_RULES = (
     "zero_velocity_static",
     "empty_neighbour_token",
 )
+# EnvParams fields a policy is trained for: its evaluations and validations take them
+# from its training config (under the authors' rules the test scripts' mu replaces its own).
+POLICY_FIELDS = ("action_scale", "observation_judges_velocity")
 # The test scripts' action scale (``policy_test.py``: ``acceler_vel=1.0``).
 AUTHORS_ACTION_SCALE = 1.0
 
@@ -120,6 +123,14 @@ class EnvParams:
         and robots (s).
       segment_horizon: the same for line segments (s).
       inverse_time_offset: the 0.2 in ``r_e = 1 / (t_e + 0.2)`` (s).
+      observation_judges_velocity: the observation's expected collision times (its
+        ``r_e``) judge each robot's actual velocity after the step instead of the command
+        of the step that led there (the authors'); the reward still judges the command.
+        An rvojax option: the command's ``r_e`` feeds the policy's own previous action
+        back into its input, and beside a parked robot a deterministic policy can then
+        flip on alternate steps between a command into the cone (seen next as
+        ``r_e > 0``) and one out of it (seen as ``r_e = 0``), turning in place. A
+        property of the policy: it must be trained and evaluated with the same value.
       reward: :class:`~rvojax.reward.RewardParams`.
 
     The authors'-simulator rules (all off by default; :meth:`authors` turns them on). Each
@@ -166,6 +177,7 @@ class EnvParams:
     disc_horizon: float = 5.0
     segment_horizon: float = 1.0
     inverse_time_offset: float = 0.2
+    observation_judges_velocity: bool = False
     reward: RewardParams = RewardParams()
     turn_clip_upper_only: bool = False
     round_controls: bool = False
@@ -196,7 +208,13 @@ class EnvParams:
         check_range(o, "heading_deadband", self.heading_deadband, 0.0, 3.14159266)
         check_range(o, "max_steps", self.max_steps, 1, 10**7, integer=True)
         check_range(o, "respawn_horizon", self.respawn_horizon, 1, 10**7, integer=True)
-        for name in ("reset_on_collision", "remove_collided", "respawn", *AUTHORS_RULES):
+        for name in (
+            "reset_on_collision",
+            "remove_collided",
+            "respawn",
+            "observation_judges_velocity",
+            *AUTHORS_RULES,
+        ):
             value = getattr(self, name)
             # Arrays and tracers are rebuilt leaves inside transformations: not checked.
             if isinstance(value, (str, int, float, np.number)) and not isinstance(
@@ -241,6 +259,11 @@ class EnvParams:
         return self.replace(
             **{name: True for name in AUTHORS_RULES}, action_scale=AUTHORS_ACTION_SCALE
         )
+
+    def policy_fields(self) -> dict[str, Any]:
+        """``{name: value}`` of the fields a policy trained with these parameters is
+        evaluated with (:data:`POLICY_FIELDS`)."""
+        return {name: getattr(self, name) for name in POLICY_FIELDS}
 
     def replace(self, **changes: Any) -> EnvParams:  # typed wrapper of flax's replace
         return dataclasses.replace(self, **changes)
@@ -317,15 +340,20 @@ class EnvState:
         """``(N,)`` active robots still navigating: the agents that act next step."""
         return self.active & ~self.arrived & ~self.collided
 
+    def observed_command(self, params: EnvParams) -> Array:
+        """``(N, 2)`` the velocity the observation's cones judge (m/s): :attr:`command`,
+        or :attr:`velocity` under ``params.observation_judges_velocity``."""
+        return rules.when(params.observation_judges_velocity, lambda _: self.velocity, self.command)
+
     def scene(self, params: EnvParams, command: Array | None = None) -> Scene:
         """The :class:`~rvojax.observation.Scene` the observation kernels read: this
         state with the robots :meth:`present` under ``params``, judging ``command``
-        (``(N, 2)`` m/s; None: :attr:`command`, what the observation sees)."""
+        (``(N, 2)`` m/s; None: :meth:`observed_command`, what the observation sees)."""
         return Scene(
             position=self.position,
             heading=self.heading,
             velocity=self.velocity,
-            command=self.command if command is None else command,
+            command=self.observed_command(params) if command is None else command,
             goal=self.goal,
             radius=self.radius,
             present=self.present(params),
@@ -822,7 +850,8 @@ CONDITIONS = ("physical", "authors")
 
 def condition_params(conditions: str, params: EnvParams) -> EnvParams:
     """The environment parameters of ``conditions`` for a policy measured physically
-    with ``params``: ``params`` itself, or :meth:`EnvParams.authors` with its step limit.
+    with ``params``: ``params`` itself, or :meth:`EnvParams.authors` with its step limit
+    and its policy fields but the action scale (the authors' test scripts' ``mu``).
 
     Raises:
       ConfigError: ``conditions`` is not one of :data:`CONDITIONS`.
@@ -830,7 +859,8 @@ def condition_params(conditions: str, params: EnvParams) -> EnvParams:
     check_choice("condition_params", "conditions", conditions, CONDITIONS)
     if conditions == "physical":
         return params
-    return EnvParams.authors(max_steps=params.max_steps)
+    own = {k: v for k, v in params.policy_fields().items() if k != "action_scale"}
+    return EnvParams.authors(max_steps=params.max_steps, **own)
 
 
 def conditions_batch(params: EnvParams, num_envs: int, authors_envs: int) -> EnvParams:

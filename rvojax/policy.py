@@ -134,8 +134,9 @@ class Policy:
         return _jitted(self.act_fn)(self.params, obs)
 
     def evaluation_params(self, **overrides: Any) -> EnvParams:
-        """The paper's evaluation setting with this policy's action scale ``mu``."""
-        values = dict(action_scale=self.config.env.action_scale)
+        """The paper's evaluation setting with this policy's action scale ``mu`` and the
+        other fields it was trained for (:data:`rvojax.env.POLICY_FIELDS`)."""
+        values = self.config.env.policy_fields()
         values.update(overrides)
         return EnvParams.evaluation(**values)
 

@@ -135,6 +135,8 @@ CONTROL_FIELDS: dict[str, tuple[float, float, bool]] = {
     "heading_deadband": (0.0, 3.14159266, False),
     "stop_speed": (0.0, 10.0, False),
 }
+# The EnvParams switches (true or false) the observation reads.
+CONTROL_SWITCHES = ("observation_judges_velocity",)
 # EnvParams fields that only the simulator reads (collisions, integration, episodes,
 # reward): a robot's controller does not depend on them.
 SIMULATOR_FIELDS = (
@@ -168,6 +170,8 @@ class EnvConstants:
         speed limit (m/s).
       max_angular_speed, turn_time_constant, heading_deadband, stop_speed: paper eq. 4's
         ``omega_max`` (rad/s), ``tau`` (s), the deadband (rad) and the stop speed (m/s).
+      observation_judges_velocity: ``r_e`` judges the robot's velocity instead of its
+        previous period's command (the policy was trained so).
     """
 
     dt: np.float32
@@ -185,6 +189,7 @@ class EnvConstants:
     turn_time_constant: np.float32
     heading_deadband: np.float32
     stop_speed: np.float32
+    observation_judges_velocity: bool = False
 
     @functools.cached_property
     def floats(self) -> types.SimpleNamespace:
@@ -199,9 +204,10 @@ class EnvConstants:
 def _env_constants(env: Any, defaults: Any) -> EnvConstants:
     """:class:`EnvConstants` from policy.json's ``env_params``.
 
-    Every field of ``env`` outside :data:`CONTROL_FIELDS` and :data:`SIMULATOR_FIELDS`
-    (a simulator option newer than this runtime) must hold its default value from
-    ``env_defaults``: a runtime that does not implement an option cannot honour it.
+    Every field of ``env`` outside :data:`CONTROL_FIELDS`, :data:`CONTROL_SWITCHES` and
+    :data:`SIMULATOR_FIELDS` (a simulator option newer than this runtime) must hold its
+    default value from ``env_defaults``: a runtime that does not implement an option
+    cannot honour it.
     """
     if not isinstance(env, dict) or not isinstance(defaults, dict):
         raise ExportError(f"{POLICY_JSON}: env_params and env_defaults must be JSON objects")
@@ -218,7 +224,15 @@ def _env_constants(env: Any, defaults: Any) -> EnvConstants:
                 f"{bracket}{low}, {high}]"
             )
         values[name] = _F32(value)
-    for name in sorted(set(env) - set(CONTROL_FIELDS) - set(SIMULATOR_FIELDS)):
+    for name in CONTROL_SWITCHES:
+        value = env.get(name, defaults.get(name, False))
+        if not isinstance(value, bool):
+            raise ExportError(
+                f"{POLICY_JSON}: env_params.{name} must be true or false, got {value!r}"
+            )
+        values[name] = value
+    known = set(CONTROL_FIELDS) | set(CONTROL_SWITCHES) | set(SIMULATOR_FIELDS)
+    for name in sorted(set(env) - known):
         if name not in defaults or env[name] != defaults[name]:
             raise ExportError(
                 f"{POLICY_JSON}: env_params.{name} = {env[name]!r} (default "
@@ -1623,7 +1637,9 @@ def observe(
     Candidates are the neighbour robots and discs whose centre lies within the sensing
     range and the segments that reach into it, in that order; each yields ``[apex, left
     ray, right ray, d, r_e]`` with ``r_e = 1 / (t_e + 0.2)`` of the expected collision
-    time of ``robot.command`` (0 when outside the cone or beyond the horizon). They are
+    time of ``robot.command`` (of ``robot.velocity`` under
+    ``constants.observation_judges_velocity``; 0 when outside the cone or beyond the
+    horizon). They are
     ranked by descending ``r_e``, then ascending ``d``, then candidate order, and the
     ``kappa`` most dangerous are kept, the most dangerous in the last slot.
 
@@ -1642,6 +1658,8 @@ def observe(
 def _observe(ego: _Ego, surroundings: Surroundings, constants: EnvConstants, kappa: int):
     """``(observation, live)``: :func:`observe`'s result, and its ``(T, 8)`` rows that
     hold a neighbour (the last ``T`` slots), which the GRU reads."""
+    if constants.observation_judges_velocity:
+        ego = ego._replace(cx=ego.vx, cy=ego.vy)
     s = surroundings
     ego_radius = ego.radius + constants.floats.safety_margin
     candidates = []
@@ -1759,7 +1777,8 @@ class Controller:
     """A policy driving one robot, called once per control period (``constants.dt``).
 
     It carries the command of the previous call, which the observation judges against
-    the current cones (``r_e``), exactly as the simulator carries it from step to step.
+    the current cones (``r_e``, unless ``constants.observation_judges_velocity``),
+    exactly as the simulator carries it from step to step.
     Call :meth:`reset` when the robot starts a new run (or after it was driven by
     something else), so the next observation sees a zero previous command.
 

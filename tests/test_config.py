@@ -43,7 +43,7 @@ from rvojax.training import selection
 
 
 def test_presets_are_registered():
-    assert set(PRESETS) == {"default", "gpu", "paper", "refined", "scenes", "smoke"}
+    assert set(PRESETS) == {"default", "gpu", "paper", "refined", "scenes", "smoke", "steady"}
     assert set(PRESET_SUMMARIES) == set(PRESETS)
     for name, build in PRESETS.items():
         config = preset(name)
@@ -112,6 +112,21 @@ def test_refined_preset_is_the_scenes_fine_tune_twice_more_from_its_result():
     assert scenes.validation.keep == "best"
     assert refined.validation == dataclasses.replace(scenes.validation, keep="final")
     selection.initial_policy_params(refined)
+
+
+def test_steady_preset_is_one_refined_stage_observing_the_velocity():
+    steady, refined = preset("steady"), preset("refined")
+    assert steady.init_policy == "refined" and len(steady.stages) == 1
+    # The first refined stage with the switch on, in the run's and the stage's env alike.
+    stage = refined.stages[0]
+    judged = stage.env_params(refined.env).replace(observation_judges_velocity=True)
+    assert steady.stages == (dataclasses.replace(stage, env=judged),)
+    assert steady.env == refined.env.replace(observation_judges_velocity=True)
+    assert steady.env.policy_fields() == {"action_scale": 0.5, "observation_judges_velocity": True}
+    same = ("ppo", "network", "kappa", "selection", "validation", "seed")
+    assert all(getattr(steady, name) == getattr(refined, name) for name in same)
+    assert steady.total_iterations == 400
+    selection.initial_policy_params(steady)
 
 
 def test_unknown_preset():
@@ -285,6 +300,12 @@ def test_stage_env_overrides():
     assert from_dict(TrainConfig, to_dict(config)) == config
     with pytest.raises(ConfigError, match=r"stages\[1\]\.env\.action_scale must equal"):
         TrainConfig(env=base, stages=(StageConfig(), StageConfig(env=EnvParams(action_scale=1.0))))
+    # The observation's judged velocity is the policy's too: one value in every stage.
+    judging = base.replace(observation_judges_velocity=True)
+    with pytest.raises(ConfigError, match=r"stages\[1\]\.env\.observation_judges_velocity"):
+        TrainConfig(env=judging, stages=(StageConfig(), StageConfig(env=own)))
+    stage = StageConfig(env=own.replace(observation_judges_velocity=True))
+    assert TrainConfig(env=judging, stages=(StageConfig(), stage)).stages[1] == stage
 
 
 def test_total_iterations():

@@ -182,6 +182,30 @@ def test_action_to_motion(scene):
     np.testing.assert_allclose(np.hypot(*new.command[0]), 1.5, rtol=1e-6)
 
 
+def test_observation_judges_the_command_or_the_velocity(scene):
+    """``r_e`` of a parked neighbour 2 m ahead (VO cone, contact at R_c + r_j = 0.5 m), by
+    hand: the previous command (0, 1) lies outside its cone, so ``r_e = 0``; the velocity
+    (1, 0) closes at 1 m/s and touches after 1.5 s, so under
+    ``observation_judges_velocity`` ``r_e = 1 / (1.5 + 0.2)``. The reward judges the
+    step's own command either way."""
+    state = scene(
+        [[0.0, 0.0], [2.0, 0.0]],
+        heading=[0.0, 0.0],
+        velocity=[[1.0, 0.0], [0.0, 0.0]],
+        command=[[0.0, 1.0], [0.0, 0.0]],
+        arrived=[False, True],
+    )
+    observe = quick_jit(ENV.observe)
+    judged = TRAIN.replace(observation_judges_velocity=True)
+    assert to_np(observe(state, TRAIN)).neighbours[0, -1, 7] == 0.0
+    r_e = to_np(observe(state, judged)).neighbours[0, -1, 7]
+    assert r_e == pytest.approx(1.0 / 1.7, rel=1e-5)
+    np.testing.assert_array_equal(state.observed_command(TRAIN), state.command)
+    np.testing.assert_array_equal(state.observed_command(judged), state.velocity)
+    action = act([0.0, 2.0])  # the same command both times, into no cone
+    assert step_env(state, action, TRAIN)[2][0] == step_env(state, action, judged)[2][0]
+
+
 # ---------------------------------------------------------------------------------------
 # Episode rules
 # ---------------------------------------------------------------------------------------
@@ -950,5 +974,9 @@ def test_condition_params_picks_the_rules():
     train = EnvParams.train()
     assert condition_params("physical", train) is train
     assert condition_params("authors", train) == EnvParams.authors(max_steps=train.max_steps)
+    # The policy's own observation stays; its mu gives way to the test scripts' 1.0.
+    judging = train.replace(observation_judges_velocity=True, action_scale=0.7)
+    authors = condition_params("authors", judging)
+    assert authors == EnvParams.authors(max_steps=train.max_steps, observation_judges_velocity=True)
     with pytest.raises(ConfigError, match=r"conditions.*paper"):
         condition_params("paper", train)

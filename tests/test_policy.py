@@ -24,6 +24,7 @@ from rvojax.policy import (
     PolicyController,
     load_policy,
     make_inference_fn,
+    policy_from_params,
     read_policy,
     save_policy,
 )
@@ -95,6 +96,11 @@ def test_load_policy_acts_like_the_network(saved, params, obs):
     np.testing.assert_allclose(np.asarray(controller(None, obs, None, None)), got, atol=1e-6)
     assert policy.evaluation_params() == EnvParams.evaluation(action_scale=CONFIG.env.action_scale)
     assert policy.evaluation_params(max_steps=10).max_steps == 10
+    # Every field the policy was trained for comes with it (EnvParams.policy_fields).
+    judging = smoke_config(kappa=3, env=EnvParams(observation_judges_velocity=True))
+    assert policy_from_params(judging, policy.params).evaluation_params() == EnvParams.evaluation(
+        action_scale=CONFIG.env.action_scale, observation_judges_velocity=True
+    )
 
 
 def test_sampling_controller_draws_the_training_gaussian(saved, obs):
@@ -176,7 +182,7 @@ def test_shipped_default_comes_from_the_default_preset():
     assert policy.extra["iteration"] <= default.total_iterations
 
 
-@pytest.mark.parametrize("name", ["scenes", "refined"])
+@pytest.mark.parametrize("name", ["scenes", "refined", "steady"])
 def test_shipped_fine_tunes_come_from_their_presets(name):
     # README: each fine-tune ships the policy `python train.py --preset NAME` hands over
     # (its best checkpoint, or its final one with validation.keep = "final") from the

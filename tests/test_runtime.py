@@ -13,6 +13,7 @@ damaged export directory or bad argument raises one error naming it.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pickle
 import shutil
@@ -27,10 +28,11 @@ import numpy as np
 import pytest
 
 from rvojax import runtime
-from rvojax.env import NavigationEnv
+from rvojax.config import smoke_config
+from rvojax.env import EnvParams, NavigationEnv
 from rvojax.export import ONNX_FILE, export_policy, load_stablehlo, onnx_session, run_onnx
 from rvojax.observation import Observation
-from rvojax.policy import load_policy
+from rvojax.policy import load_policy, policy_from_params
 from rvojax.scenarios import CircleScenario
 
 ROBOTS, SEGMENTS, DISCS = 10, 2, 2
@@ -209,6 +211,30 @@ def test_observation_builder_equals_the_simulators(driven, name):
 @pytest.mark.parametrize("name", SCENES)
 def test_controller_commands_and_conversion_equal_the_simulators(driven, name):
     gaps = driven[name]["gaps"]
+    assert gaps["command"] <= 1e-6 and gaps["linear"] <= 1e-5 and gaps["angular"] <= 1e-4, gaps
+
+
+def test_a_policy_observing_its_velocity_is_deployed_so(tmp_path, simulator, policy, starts):
+    """A policy trained with ``env.observation_judges_velocity`` exports the switch, and
+    its controllers judge ``r_e`` on the robot's velocity: the obstacle scene driven robot
+    by robot gives the simulator's observations and commands under the switch."""
+    judging = smoke_config(env=EnvParams(observation_judges_velocity=True))
+    judging = dataclasses.replace(judging, network=policy.config.network, kappa=policy.config.kappa)
+    trained = policy_from_params(judging, policy.params, "judging")
+    exported = runtime.load(export_policy(trained, tmp_path / "export", check=False))
+    assert exported.constants.observation_judges_velocity
+    params = trained.evaluation_params()
+    assert params.observation_judges_velocity
+    run = _drive(exported, simulator, params, starts["obstacles"], 60)
+    seen = np.array([neighbours[..., 7] for _, neighbours, _ in run["seen"]])
+    assert (seen > 0).mean() > 0.05  # collision times were judged, not all zero
+    swaps = 0
+    for built, (proprio, neighbours, mask) in zip(run["built"], run["seen"], strict=True):
+        np.testing.assert_array_equal(built.neighbour_mask, mask)
+        np.testing.assert_allclose(built.proprio, proprio, rtol=0, atol=OBS_TOL)
+        swaps += _near_tie_swaps(built.neighbours, neighbours)
+    assert swaps <= 0.01 * len(run["built"]), swaps
+    gaps = run["gaps"]
     assert gaps["command"] <= 1e-6 and gaps["linear"] <= 1e-5 and gaps["angular"] <= 1e-4, gaps
 
 
@@ -565,7 +591,7 @@ def test_simulator_options_the_runtime_lacks_are_refused(export_dir, tmp_path):
     flags = [
         name
         for name, value in meta["env_defaults"].items()
-        if value is False and name not in runtime.SIMULATOR_FIELDS
+        if value is False and name not in (*runtime.SIMULATOR_FIELDS, *runtime.CONTROL_SWITCHES)
     ]
     if not flags:
         pytest.skip("EnvParams has no boolean option beyond the simulator's own")

@@ -30,7 +30,7 @@ def _episodes_program(
     robots: int,
     kappa: int,
     network: NetworkConfig,
-    action_scale: float,
+    policy_fields: tuple[tuple[str, Any], ...],
     conditions: str,
 ) -> Callable:
     """``run(params, keys) -> EpisodeStats`` of one validation setting, jitted; shared by
@@ -38,9 +38,10 @@ def _episodes_program(
 
     Under the ``authors`` conditions the episodes follow :meth:`EnvParams.authors` (its
     own action scale, mu = 1.0, whatever the policy's) with the evaluation's step limit,
-    and the random square is the authors' 9 m, as ``eval.py --conditions authors``."""
+    and the random square is the authors' 9 m, as ``eval.py --conditions authors``.
+    ``policy_fields`` are the policy's :meth:`EnvParams.policy_fields` as items."""
     act = make_inference_fn(network)
-    env_params = condition_params(conditions, EnvParams.evaluation(action_scale=action_scale))
+    env_params = condition_params(conditions, EnvParams.evaluation(**dict(policy_fields)))
     env = NavigationEnv(protocol_scenario(scenario, robots, conditions), kappa)
 
     def run(params, keys):
@@ -121,7 +122,12 @@ def _programs(config: TrainConfig) -> dict[tuple[str, int], Callable]:
             setting_label(val.scenarios, scenario, robots, val.condition_names, condition),
             robots,
         ): _episodes_program(
-            scenario, robots, config.kappa, config.network, config.env.action_scale, condition
+            scenario,
+            robots,
+            config.kappa,
+            config.network,
+            tuple(config.env.policy_fields().items()),
+            condition,
         )
         for condition in val.condition_names
         for scenario in val.scenarios

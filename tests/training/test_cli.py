@@ -183,6 +183,7 @@ def test_help_documents_every_flag(capsys):
         "refined",
         "scenes",
         "smoke",
+        "steady",
         "FIELD=VALUE",
         "ppo.actor_lr",
         "--resume",

@@ -94,6 +94,28 @@ def test_authors_validation_runs_the_evaluations_authors_episodes():
         assert want["avg_speed_mean"] == pytest.approx(float(np.mean(stats.mean_speed)))
 
 
+def test_validation_observes_as_the_policy_was_trained():
+    """A policy trained with ``env.observation_judges_velocity`` is validated with it:
+    the setting is the evaluation's episodes with that observation, not the default's."""
+    from rvojax.env import EnvParams, NavigationEnv
+    from rvojax.evaluation import build_scenario
+    from rvojax.rollout import run_episodes
+
+    base = config("random", "physical,authors")
+    judging = from_dict(TrainConfig, to_dict(base) | {"env": {"observation_judges_velocity": True}})
+    got = make_validator(judging)(SCENES.params)
+    keys = jax.random.split(jax.random.key(5 + 6), 6)
+    for conditions, make in (("physical", EnvParams.evaluation), ("authors", EnvParams.authors)):
+        env = NavigationEnv(build_scenario("random", 6, conditions), SCENES.config.kappa)
+        speeds = {}
+        for flag in (False, True):
+            params = make(observation_judges_velocity=flag)
+            stats = jax.device_get(run_episodes(env, params, SCENES.controller, keys)[0])
+            speeds[flag] = float(np.mean(stats.mean_speed))
+        assert speeds[True] != speeds[False], conditions  # the flag changes these episodes
+        assert got[f"{conditions} 6"]["avg_speed_mean"] == pytest.approx(speeds[True])
+
+
 def test_validation_under_two_conditions_is_each_alone():
     """Both rules together label every setting by its rules and score it as the
     validation under those rules alone; the score is the mean over all settings."""
