@@ -521,6 +521,28 @@ class TrainConfig:
         minutes = self.max_minutes if max_minutes is None else max_minutes
         return dataclasses.replace(self, stages=stages, max_minutes=minutes)
 
+    def with_policy_fields(self, **values: Any) -> TrainConfig:
+        """This config with the :data:`~rvojax.env.POLICY_FIELDS` in ``values`` (e.g.
+        ``observation_judges_velocity=True``) set on its environment and on every stage's
+        own: a policy is trained and evaluated with one value of each.
+
+        Raises:
+          ConfigError: a name in ``values`` is not a policy field.
+        """
+        unknown = sorted(set(values) - set(POLICY_FIELDS))
+        if unknown:
+            raise ConfigError(
+                f"TrainConfig.with_policy_fields: {unknown} are not policy fields; "
+                f"policy fields: {list(POLICY_FIELDS)}"
+            )
+        stages = tuple(
+            stage
+            if stage.env is None
+            else dataclasses.replace(stage, env=stage.env.replace(**values))
+            for stage in self.stages
+        )
+        return dataclasses.replace(self, env=self.env.replace(**values), stages=stages)
+
     def continues(self, recorded: TrainConfig) -> bool:
         """Whether this config can resume a run written with ``recorded``: the same, or
         :meth:`extended` from it (a longer last stage, another wall-time limit)."""
@@ -747,19 +769,14 @@ def steady_config(**overrides: Any) -> TrainConfig:
     place until the episode times out (docs/method.md section 3).
     """
     refined = refined_config()
-    env = refined.env.replace(observation_judges_velocity=True)
     first = refined.stages[0]
-    stage = dataclasses.replace(
-        first, env=first.env_params(refined.env).replace(observation_judges_velocity=True)
+    one = dataclasses.replace(
+        refined, stages=(dataclasses.replace(first, env=first.env_params(refined.env)),)
     )
-    values: dict[str, Any] = dict(
-        name="steady",
-        init_policy="refined",
-        env=env,
-        stages=(stage,),
-    )
+    steady = one.with_policy_fields(observation_judges_velocity=True)
+    values: dict[str, Any] = dict(name="steady", init_policy="refined")
     values.update(overrides)
-    return dataclasses.replace(refined, **values)
+    return dataclasses.replace(steady, **values)
 
 
 def paper_config(**overrides: Any) -> TrainConfig:

@@ -129,6 +129,26 @@ def test_steady_preset_is_one_refined_stage_observing_the_velocity():
     selection.initial_policy_params(steady)
 
 
+def test_with_policy_fields_sets_the_run_and_every_stage_env():
+    default = preset("default")
+    own = [i for i, stage in enumerate(default.stages) if stage.env is not None]
+    assert own and len(own) < len(default.stages)  # both kinds of stage are covered
+    judged = default.with_policy_fields(observation_judges_velocity=True, action_scale=0.25)
+    for before, after in zip(default.stages, judged.stages, strict=True):
+        if before.env is None:
+            assert after == before  # inherits the run's env, which carries the fields
+        else:
+            assert after.env == before.env.replace(
+                observation_judges_velocity=True, action_scale=0.25
+            )
+    assert judged.env == default.env.replace(observation_judges_velocity=True, action_scale=0.25)
+    with pytest.raises(ConfigError, match=r"\['dt'\] are not policy fields.*action_scale"):
+        default.with_policy_fields(dt=0.2)
+    # Set on the run alone, the stage with its own env disagrees: one clear error.
+    with pytest.raises(ConfigError, match=r"stages\[2\]\.env\.observation_judges_velocity"):
+        dataclasses.replace(default, env=default.env.replace(observation_judges_velocity=True))
+
+
 def test_unknown_preset():
     with pytest.raises(ConfigError, match=r"unknown preset 'nope'.*default.*paper.*smoke"):
         preset("nope")

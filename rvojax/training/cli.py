@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 from rvojax.config import PRESET_SUMMARIES, PRESETS, TrainConfig, preset
+from rvojax.env import POLICY_FIELDS
 from rvojax.policy import CheckpointError
 from rvojax.serialization import replace_paths, to_dict
 from rvojax.training.driver import TrainResult, train
@@ -232,7 +233,9 @@ def _add_config_flags(parser: argparse.ArgumentParser) -> None:
         help="override any config field by dotted path, e.g. "
         "--set ppo.actor_lr=1e-4 --set network.gru_hidden=128; tuples and "
         'stages take JSON, e.g. --set \'stages=[{"num_robots": 10, '
-        '"iterations": 100}]\' (repeatable)',
+        "\"iterations\": 100}]'; a policy field of the run's env "
+        "(env.observation_judges_velocity, env.action_scale) is set in every "
+        "stage's env too (repeatable)",
     )
 
 
@@ -245,8 +248,28 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
             raise ConfigError(f"--set expects FIELD=VALUE, got {item!r}")
         field, value = item.split("=", 1)
         items.append((field.strip(), value.strip()))
-    # All at once: a check between two fields sees both overrides, in either order.
-    return replace_paths(preset(args.preset or "default"), items)
+    return apply_overrides(preset(args.preset or "default"), items)
+
+
+def apply_overrides(config: TrainConfig, items: list[tuple[str, object]]) -> TrainConfig:
+    """``config`` with the ``(dotted field, value)`` overrides set, later ones winning.
+
+    All at once, so a check between two fields sees both, in either order. A policy
+    field of the run's environment (``env.observation_judges_velocity``, ``env.
+    action_scale``: :data:`~rvojax.env.POLICY_FIELDS`) is set on every stage's own
+    environment too (:meth:`TrainConfig.with_policy_fields`): a policy has one value.
+    """
+    policy = {f"env.{name}" for name in POLICY_FIELDS}
+    wholes = [i for i, (path, _) in enumerate(items) if path == "env"]
+    after = wholes[-1] if wholes else -1  # a whole env set later replaces earlier fields
+    fields = [
+        (p.partition(".")[2], v) for i, (p, v) in enumerate(items) if p in policy and i > after
+    ]
+    config = replace_paths(config, [item for item in items if item[0] not in policy])
+    if not fields:
+        return config
+    env = replace_paths(config.env, fields)
+    return config.with_policy_fields(**{name: getattr(env, name) for name, _ in fields})
 
 
 def resolve(args: argparse.Namespace) -> tuple[TrainConfig, Path]:

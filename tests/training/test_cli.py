@@ -227,6 +227,23 @@ def test_print_config(dirs, h):
     assert code == 0 and json.loads(out)["name"] == "default"
 
 
+def test_a_policy_field_set_on_the_run_holds_in_every_stage(h):
+    # The default's third stage has an environment of its own; the switch set on the
+    # run's must reach it, since a policy is trained and evaluated with one value.
+    code, out, _ = h.run_main(
+        ["--print-config", "--set", "env.observation_judges_velocity=true",
+         "--set", "env.action_scale=0.25", "--set", "env.dt=0.1"]
+    )  # fmt: skip
+    assert code == 0
+    config = from_dict(TrainConfig, json.loads(out))
+    default = PRESETS["default"]()
+    assert any(stage.env is not None for stage in default.stages)
+    for stage in config.stages:
+        env = stage.env_params(config.env)
+        assert env.observation_judges_velocity is True and env.action_scale == 0.25
+    assert config == default.with_policy_fields(observation_judges_velocity=True, action_scale=0.25)
+
+
 def test_print_config_of_a_resumed_run(reference, h):
     code, out, _ = h.run_main(["--resume", reference[0], "--print-config"])
     assert code == 0 and from_dict(TrainConfig, json.loads(out)) == smoke_config()
