@@ -13,7 +13,6 @@ command-judged ``r_e`` causes (docs/method.md section 3), not a protocol result.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
@@ -25,13 +24,7 @@ def judging_copy(name: str, directory: Path) -> Path:
     """Save ``name``'s parameters under a config observing the velocity; returns the
     directory."""
     policy = load_policy(name)
-    config = policy.config
-    judged = lambda env: env.replace(observation_judges_velocity=True)
-    stages = tuple(
-        dataclasses.replace(stage, env=None if stage.env is None else judged(stage.env))
-        for stage in config.stages
-    )
-    config = dataclasses.replace(config, env=judged(config.env), stages=stages)
+    config = policy.config.with_policy_fields(observation_judges_velocity=True)
     extra = {"probe": f"{name} evaluated with observation_judges_velocity, not trained so"}
     save_policy(directory, policy.params, config, extra)
     return directory

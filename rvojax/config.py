@@ -456,8 +456,8 @@ class TrainConfig:
                 f"TrainConfig.stages[0].restart_schedule must be 0 (the first stage always "
                 f"starts a fresh learner on ppo.total_iterations), got {stage.restart_schedule}"
             )
-        for name in POLICY_FIELDS:
-            if stage.env is not None and getattr(stage.env, name) != getattr(self.env, name):
+        for name in POLICY_FIELDS if stage.env is not None else ():
+            if getattr(stage.env, name) != getattr(self.env, name):
                 raise ConfigError(
                     f"TrainConfig.stages[{index}].env.{name} must equal "
                     f"TrainConfig.env.{name} ({getattr(self.env, name)}), got "

@@ -195,23 +195,35 @@ def _near_tie_swaps(built: np.ndarray, seen: np.ndarray) -> int:
     return swaps
 
 
-@pytest.mark.parametrize("name", SCENES)
-def test_observation_builder_equals_the_simulators(driven, name):
-    run = driven[name]
-    assert len(run["built"]) > 200
+def _assert_observations_match(run):
+    """The runtime's observations of a :func:`_drive` run equal the simulator's, up to
+    near-tie slot swaps; rare: e.g. two walls at the same distance to within a rounding
+    step."""
     swaps = 0
     for built, (proprio, neighbours, mask) in zip(run["built"], run["seen"], strict=True):
         np.testing.assert_array_equal(built.neighbour_mask, mask)
         np.testing.assert_allclose(built.proprio, proprio, rtol=0, atol=OBS_TOL)
         swaps += _near_tie_swaps(built.neighbours, neighbours)
-    # Rare: e.g. two walls at the same distance to within a rounding step.
     assert swaps <= 0.01 * len(run["built"]), swaps
+
+
+def _assert_commands_match(run):
+    """The runtime's commands and ``(v, omega)`` of a :func:`_drive` run equal the
+    simulator's."""
+    gaps = run["gaps"]
+    assert gaps["command"] <= 1e-6 and gaps["linear"] <= 1e-5 and gaps["angular"] <= 1e-4, gaps
+
+
+@pytest.mark.parametrize("name", SCENES)
+def test_observation_builder_equals_the_simulators(driven, name):
+    run = driven[name]
+    assert len(run["built"]) > 200
+    _assert_observations_match(run)
 
 
 @pytest.mark.parametrize("name", SCENES)
 def test_controller_commands_and_conversion_equal_the_simulators(driven, name):
-    gaps = driven[name]["gaps"]
-    assert gaps["command"] <= 1e-6 and gaps["linear"] <= 1e-5 and gaps["angular"] <= 1e-4, gaps
+    _assert_commands_match(driven[name])
 
 
 def test_a_policy_observing_its_velocity_is_deployed_so(tmp_path, simulator, policy, starts):
@@ -228,14 +240,8 @@ def test_a_policy_observing_its_velocity_is_deployed_so(tmp_path, simulator, pol
     run = _drive(exported, simulator, params, starts["obstacles"], 60)
     seen = np.array([neighbours[..., 7] for _, neighbours, _ in run["seen"]])
     assert (seen > 0).mean() > 0.05  # collision times were judged, not all zero
-    swaps = 0
-    for built, (proprio, neighbours, mask) in zip(run["built"], run["seen"], strict=True):
-        np.testing.assert_array_equal(built.neighbour_mask, mask)
-        np.testing.assert_allclose(built.proprio, proprio, rtol=0, atol=OBS_TOL)
-        swaps += _near_tie_swaps(built.neighbours, neighbours)
-    assert swaps <= 0.01 * len(run["built"]), swaps
-    gaps = run["gaps"]
-    assert gaps["command"] <= 1e-6 and gaps["linear"] <= 1e-5 and gaps["angular"] <= 1e-4, gaps
+    _assert_observations_match(run)
+    _assert_commands_match(run)
 
 
 def test_controller_retraces_the_batched_rollout(driven, simulator, params, policy, starts):
