@@ -19,9 +19,17 @@ With candidate selection (the default preset), seed S trains the candidates S, S
 so seeds 3 apart or more never share a learner. The default's own seed (0, with 1 and 2)
 is what the recipe was tuned on: leave it out.
 
+``--set FIELD=VALUE`` (as ``train.py``'s, repeatable) changes every phase's config, so a
+variant of the recipe gets its spread from the same seeds, e.g. ``--set
+env.observation_judges_velocity=true``. A run already in a seed's directory must have
+been trained with the config asked for: a kept run of another config is an error, not a
+row of the table.
+
     python benchmarks/recipe_spread.py --seeds 100,200,300 --out runs/spread
     python benchmarks/recipe_spread.py --seeds 100 --skip-training    # evaluate only
     python benchmarks/recipe_spread.py --seeds 100,200,300 --out runs/spread --then scenes,refined
+    python benchmarks/recipe_spread.py --seeds 100,200,300 --out runs/spread-velocity \
+        --set env.observation_judges_velocity=true
 """
 
 from __future__ import annotations
@@ -38,16 +46,37 @@ SCENARIOS = ("circle", "random")
 CONDITIONS = ("physical", "authors")
 
 
-def train_seed(preset_name: str, seed: int, run_dir: Path, init_policy: str | None = None) -> dict:
-    """Train (or resume, or keep) the run of ``seed``, from ``init_policy`` if given (a
-    fine-tune); its wall time and iterations."""
+def phase_config(
+    preset_name: str, seed: int, init_policy: str | None, overrides: list[tuple[str, str]]
+):
+    """The config of one phase: the preset at ``seed``, fine-tuning ``init_policy`` if
+    given, with the ``--set`` overrides."""
     from rvojax.config import preset
-    from rvojax.training import train
-    from rvojax.training.run_dir import RunDirectory
+    from rvojax.training.cli import apply_overrides
 
-    overrides = {} if init_policy is None else {"init_policy": init_policy}
-    config = preset(preset_name, seed=seed, **overrides)
+    init = {} if init_policy is None else {"init_policy": init_policy}
+    return apply_overrides(preset(preset_name, seed=seed, **init), overrides)
+
+
+def train_seed(
+    preset_name: str,
+    seed: int,
+    run_dir: Path,
+    init_policy: str | None = None,
+    overrides: list[tuple[str, str]] = (),
+) -> dict:
+    """Train (or resume, or keep) the run of ``seed``, from ``init_policy`` if given (a
+    fine-tune), with the ``--set`` overrides; its wall time and iterations."""
+    from rvojax.training import train
+    from rvojax.training.run_dir import RunDirectory, stored_config
+
+    config = phase_config(preset_name, seed, init_policy, list(overrides))
     if (run_dir / "final" / "policy.npz").is_file() and not _stopped_early(run_dir):
+        if stored_config(run_dir) != config:
+            raise SystemExit(
+                f"{run_dir} holds a run of another config than --preset {preset_name} "
+                f"--seed {seed} with these --set values: give another --out"
+            )
         return {"seed": seed, "trained": "kept"}
     start = time.perf_counter()
     resume = run_dir.is_dir() and bool(RunDirectory(run_dir).checkpoint_steps())
@@ -176,6 +205,7 @@ def _preset_list(text: str) -> list[str]:
 
 def main() -> None:
     from rvojax.config import PRESETS
+    from rvojax.training.cli import add_overrides_argument, parse_overrides
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     presets = sorted(PRESETS)
@@ -185,6 +215,9 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100, help="episodes per setting")
     parser.add_argument("--workers", type=int, default=2, help="evaluation processes")
     parser.add_argument("--skip-training", action="store_true", help="evaluate existing runs")
+    add_overrides_argument(
+        parser, "override a config field of every phase, as train.py's --set (repeatable)"
+    )
     parser.add_argument(
         "--then",
         metavar="PRESET[,PRESET...]",
@@ -194,6 +227,7 @@ def main() -> None:
         "seed, each from the one before) and evaluate each: a multi-phase recipe's spread",
     )
     args = parser.parse_args()
+    overrides = parse_overrides(args.overrides)
     seeds = [int(s) for s in args.seeds.split(",")]
     out = Path(args.out)
     recipe = phases(args.preset, args.then)
@@ -205,7 +239,8 @@ def main() -> None:
             run_dir = out / f"seed-{seed}{suffix}"
             if not args.skip_training and (previous is None or _has_policy(previous)):
                 init = None if previous is None else str(previous)
-                training.append({"phase": label, **train_seed(name, seed, run_dir, init)})
+                trained = train_seed(name, seed, run_dir, init, overrides)
+                training.append({"phase": label, **trained})
                 print(json.dumps(training[-1]), flush=True)
             previous = run_dir
             if not _has_policy(run_dir):
@@ -221,6 +256,7 @@ def main() -> None:
     record = {
         "preset": args.preset,
         "then": args.then,
+        "set": args.overrides,
         "episodes": args.episodes,
         "training": training,
         "success": tables,

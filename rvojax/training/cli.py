@@ -224,13 +224,9 @@ def _add_config_flags(parser: argparse.ArgumentParser) -> None:
         "default, a policy file or directory, or a run directory) instead of a random "
         "initialisation; its network must be the config's (preset value: none)",
     )
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="override any config field by dotted path, e.g. "
+    add_overrides_argument(
+        parser,
+        "override any config field by dotted path, e.g. "
         "--set ppo.actor_lr=1e-4 --set network.gru_hidden=128; tuples and "
         'stages take JSON, e.g. --set \'stages=[{"num_robots": 10, '
         "\"iterations\": 100}]'; a policy field of the run's env "
@@ -243,12 +239,32 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The preset with the config flags and ``--set`` overrides applied, in order."""
     items = [(field, getattr(args, flag)) for flag, field in CONFIG_FLAGS]
     items = [(field, value) for field, value in items if value is not None]
-    for item in args.overrides:
+    items += parse_overrides(args.overrides)
+    return apply_overrides(preset(args.preset or "default"), items)
+
+
+def add_overrides_argument(parser: argparse.ArgumentParser, help_text: str) -> None:
+    """The repeatable ``--set FIELD=VALUE`` flag (into ``args.overrides``; read it with
+    :func:`parse_overrides`)."""
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help=help_text,
+    )
+
+
+def parse_overrides(texts: list[str]) -> list[tuple[str, str]]:
+    """``--set`` values (``FIELD=VALUE``) as ``(dotted field, value text)`` pairs."""
+    items = []
+    for item in texts:
         if "=" not in item:
             raise ConfigError(f"--set expects FIELD=VALUE, got {item!r}")
         field, value = item.split("=", 1)
         items.append((field.strip(), value.strip()))
-    return apply_overrides(preset(args.preset or "default"), items)
+    return items
 
 
 def apply_overrides(config: TrainConfig, items: list[tuple[str, object]]) -> TrainConfig:
