@@ -114,7 +114,7 @@ def replace_paths(config: T, items: Sequence[tuple[str, Any]]) -> T:
             raise ConfigError(
                 f"{type(config).__name__} has no field {head!r}; fields: {sorted(names)}"
             )
-        if rest and not dataclasses.is_dataclass(getattr(config, head)):
+        if rest and not _is_section(getattr(config, head)):
             raise ConfigError(
                 f"{type(config).__name__}.{head} is a value, not a config section: "
                 f"cannot set {path!r}"
@@ -127,8 +127,44 @@ def replace_paths(config: T, items: Sequence[tuple[str, Any]]) -> T:
         changes[head] = value
         nested.pop(head, None)
     for head, inner in nested.items():
-        changes[head] = replace_paths(changes.get(head, getattr(config, head)), inner)
+        current = changes.get(head, getattr(config, head))
+        if isinstance(current, tuple):
+            changes[head] = _replace_in_sections(current, inner, type(config).__name__, head)
+        else:
+            changes[head] = replace_paths(current, inner)
     return dataclasses.replace(config, **changes) if changes else config
+
+
+def _is_section(value: Any) -> bool:
+    """A config, or a non-empty tuple of them (``TrainConfig.stages``)."""
+    if isinstance(value, tuple):
+        return bool(value) and all(dataclasses.is_dataclass(v) for v in value)
+    return dataclasses.is_dataclass(value)
+
+
+def _replace_in_sections(
+    sections: tuple[Any, ...], items: Sequence[tuple[str, Any]], owner: str, field: str
+) -> tuple[Any, ...]:
+    """``sections`` (the tuple field ``owner.field``) with ``(index.dotted path, value)``
+    items set, e.g. ``("2.iterations", "1200")`` on the third stage."""
+    by_index: dict[int, list[tuple[str, Any]]] = {}
+    for path, value in items:
+        index_text, _, rest = path.partition(".")
+        try:
+            index = int(index_text)
+        except ValueError:
+            index = -1
+        if not 0 <= index < len(sections) or not rest:
+            raise ConfigError(
+                f"{owner}.{field} has {len(sections)} entries: set a field of one as "
+                f"'{field}.INDEX.FIELD' with INDEX 0-{len(sections) - 1}, "
+                f"got {field + '.' + path!r}"
+            )
+        by_index.setdefault(index, []).append((rest, value))
+    return tuple(
+        replace_paths(section, by_index[i]) if i in by_index else section
+        for i, section in enumerate(sections)
+    )
 
 
 def _parse(tp: Any, text: str, where: str) -> Any:

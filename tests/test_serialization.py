@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -218,6 +219,21 @@ def test_replace_path_stages_json():
     assert section.ppo == PPOConfig(num_envs=2, update_mode="paper")
 
 
+def test_replace_path_sets_one_stage_by_index():
+    config = replace_paths(BASE, [("stages.1.iterations", "7"), ("stages.0.lr_scale", "0.5")])
+    assert config.stages == (
+        dataclasses.replace(BASE.stages[0], lr_scale=0.5),
+        dataclasses.replace(BASE.stages[1], iterations=7),
+    )
+    # A stage's own env section is reached through its index too.
+    staged = replace_path(BASE, "stages.1.env.dt", "0.05")
+    assert staged.stages[1].env == BASE.stages[1].env.replace(dt=0.05)
+    assert staged.stages[0] == BASE.stages[0]
+    # Stages set whole, then one of them: the index applies to the new tuple.
+    whole = replace_paths(BASE, [("stages", '[{"num_robots": 3}]'), ("stages.0.iterations", "9")])
+    assert whole.stages == (StageConfig(num_robots=3, iterations=9),)
+
+
 def test_replace_paths_checks_related_fields_on_their_final_values():
     # respawn needs reset_on_collision=False: alone it is refused, with it in either order
     # it is accepted.
@@ -270,6 +286,12 @@ def test_replace_path_python_values():
         ("stages", '[{"num_robots": 0}]', r"StageConfig\.num_robots = 0"),
         ("stages", "[]", r"stages must not be empty"),
         ("stages", '{"num_robots": 2}', r"TrainConfig\.stages must be a list"),
+        ("stages.2.iterations", "1", r"TrainConfig\.stages has 2 entries.*INDEX 0-1"),
+        ("stages.-1.iterations", "1", r"TrainConfig\.stages has 2 entries"),
+        ("stages.first.iterations", "1", r"TrainConfig\.stages has 2 entries"),
+        ("stages.0", "{}", r"TrainConfig\.stages has 2 entries"),
+        ("stages.0.bogus", "1", r"StageConfig has no field 'bogus'"),
+        ("stages.0.iterations", "-1", r"StageConfig\.iterations"),
         ("validation.robots", "[0]", r"ValidationConfig\.robots"),
         ("max_minutes", "inf", r"max_minutes"),
         ("env.dt", "nan", r"EnvParams\.dt"),

@@ -227,7 +227,8 @@ def _add_config_flags(parser: argparse.ArgumentParser) -> None:
     add_overrides_argument(
         parser,
         "override any config field by dotted path, e.g. "
-        "--set ppo.actor_lr=1e-4 --set network.gru_hidden=128; tuples and "
+        "--set ppo.actor_lr=1e-4 --set network.gru_hidden=128; one stage's "
+        "field by its index from 0, e.g. --set stages.2.iterations=1200; tuples and "
         'stages take JSON, e.g. --set \'stages=[{"num_robots": 10, '
         "\"iterations\": 100}]'; a policy field of the run's env "
         "(env.observation_judges_velocity, env.action_scale) is set in every "
