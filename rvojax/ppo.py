@@ -86,6 +86,14 @@ class PPOConfig:
       normalize_advantages: per-minibatch advantage normalisation.
       bootstrap_truncation: bootstrap from the final observation at truncation (the
         authors' code does not).
+      collision_bootstrap: a robot's collision step takes the value of the state it
+        collided from as its next value, instead of 0: the collided robot counts as
+        stuck there, the collision step's reward recurring (so the critic's value of a
+        certain collision tends to that reward / (1 - gamma), about -1,000 at a -10
+        penalty and gamma 0.99). Off (a collision ends the robot's return, as in the
+        authors' code), a robot facing more shaped penalty on its way to the goal than
+        the collision penalty (in a dense crowd, a few steps at ``xi <= 0.1``, down to
+        -18 each) gains by colliding, and in mixed dense scenes a learner does.
       reward_scale: rewards are multiplied by this before learning.
       ema_decay: per-iteration decay of an exponential moving average of the parameters
         (Polyak averaging), the parameters that validation scores and a run ships; 0
@@ -117,6 +125,7 @@ class PPOConfig:
     target_kl: float | None = 0.02
     normalize_advantages: bool = True
     bootstrap_truncation: bool = True
+    collision_bootstrap: bool = False
     reward_scale: float = 1.0
     ema_decay: float = 0.0
     resets_per_step: int = 0
@@ -182,6 +191,7 @@ class Transition:
       value: ``(...)`` the critic's value of ``obs``.
       reward: ``(...)`` reward received (scaled).
       terminated, truncated: ``(...)`` bool, from the environment.
+      collided: ``(...)`` bool, the robot collided at this step (terminated with it).
       acting: ``(...)`` bool, the robot was moving: a real learning sample.
       final_obs: observation after the step before any auto-reset (truncation bootstrap).
     """
@@ -193,6 +203,7 @@ class Transition:
     reward: Array
     terminated: Array
     truncated: Array
+    collided: Array
     acting: Array
     final_obs: Observation
 
@@ -333,6 +344,7 @@ def rollout(
             reward=reward * reward_scale,
             terminated=terminated,
             truncated=truncated,
+            collided=info["collided_now"],
             acting=info["acting"],
             final_obs=info["final_observation"],
         )
@@ -753,6 +765,12 @@ def make_batch(
     # Without bootstrapping, a truncated step is treated like a terminal one (the
     # authors' behaviour): cut the recursion, next value 0.
     terminated = transitions.terminated | (transitions.truncated & ~config.bootstrap_truncation)
+    if config.collision_bootstrap:
+        # A collision step as a truncation whose final value is the robot's own value.
+        collided = transitions.collided
+        terminated = terminated & ~collided
+        truncated = truncated | collided
+        final_value = jnp.where(collided, transitions.value, final_value)
     advantages, targets = compute_gae(
         transitions.reward,
         transitions.value,

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 
 import jax
 import jax.numpy as jnp
@@ -291,6 +292,7 @@ def test_make_batch_bootstraps_and_flattens(learner):
     data = _gae_data(6, (T, B, N))
     obs, final_obs, last_obs = (_observation(rng, s) for s in ((T, B, N), (T, B, N), (B, N)))
     acting = rng.random((T, B, N)) < 0.8
+    collided = data["terminated"] & (rng.random((T, B, N)) < 0.5)  # some terminations
     transitions = Transition(
         obs=obs,
         action=jnp.asarray(rng.normal(size=(T, B, N, 2)), jnp.float32),
@@ -299,26 +301,34 @@ def test_make_batch_bootstraps_and_flattens(learner):
         reward=jnp.asarray(data["reward"]),
         terminated=jnp.asarray(data["terminated"]),
         truncated=jnp.asarray(data["truncated"]),
+        collided=jnp.asarray(collided),
         acting=jnp.asarray(acting),
         final_obs=final_obs,
     )
     final_value = np.asarray(apply(params, final_obs)[2])
     last_value = np.asarray(apply(params, last_obs)[2])
-    for bootstrap in (True, False):
-        config = PPOConfig(bootstrap_truncation=bootstrap, gamma=0.95, gae_lambda=0.9)
+    assert collided.any() and (data["terminated"] & ~collided).any()
+    for bootstrap, at_collision in itertools.product((True, False), (False, True)):
+        config = PPOConfig(
+            bootstrap_truncation=bootstrap,
+            collision_bootstrap=at_collision,
+            gamma=0.95,
+            gae_lambda=0.9,
+        )
         batch = quick_jit(lambda p, t, o, c=config: make_batch(NETWORK, p, t, o, c))(
             params, transitions, last_obs
         )
         if bootstrap:
-            want_adv, want_ret = reference_gae(
-                data["reward"], data["value"], data["terminated"], data["truncated"],
-                final_value, last_value, 0.95, 0.9,
-            )  # fmt: skip
+            ends, cuts, finals = data["terminated"], data["truncated"], final_value
         else:  # the authors' loop: a truncated step ends the return like a terminal one
-            want_adv, want_ret = reference_gae(
-                data["reward"], data["value"], data["terminated"] | data["truncated"],
-                np.zeros_like(data["truncated"]), final_value, last_value, 0.95, 0.9,
-            )  # fmt: skip
+            ends = data["terminated"] | data["truncated"]
+            cuts, finals = np.zeros_like(data["truncated"]), np.zeros_like(final_value)
+        if at_collision:  # a collision: cut, and bootstrapped from the robot's own value
+            ends, cuts = ends & ~collided, cuts | collided
+            finals = np.where(collided, data["value"], finals)
+        want_adv, want_ret = reference_gae(
+            data["reward"], data["value"], ends, cuts, finals, last_value, 0.95, 0.9
+        )
         np.testing.assert_allclose(
             np.asarray(batch.advantage), want_adv.reshape(-1), rtol=1e-4, atol=1e-5
         )
