@@ -8,9 +8,9 @@ is ``stages.0``), so a stage-3 variant is measured from the same learner without
 training stages 1-2 again.
 
 The learner goes on at the learning rate it had: its schedule position ``k`` (its own
-iterations at the selection) is folded into a schedule of its own (``ppo.total_iterations
-= T - 0.9 k`` and the stage's ``lr_scale`` times ``1 - 0.9 k / T``, exact for the
-annealed ``1 - 0.9 t / T`` of :func:`rvojax.ppo.learning_rate_factor` while ``t < T``). What differs
+iterations at the selection) is folded into a schedule of its own (the rate factor
+``f = 1 - 0.9 k / T`` of :func:`rvojax.ppo.learning_rate_factor` times the stage's
+``lr_scale``, annealed over ``f T`` iterations: exact while ``t < T``). What differs
 from the run's own stage: fresh Adam moments, a moving average started at the learner's
 parameters, environments drawn from the probe's seed (``seed + c``), and no candidate
 selection.
@@ -26,18 +26,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 from pathlib import Path
 
 
 def start_policy(run: Path, candidate: int, out: Path) -> tuple[object, int]:
     """Write candidate ``candidate``'s learner of ``run`` to ``out/policy.npz``; returns
     the run's config and the learner's iteration at the selection."""
-    import jax
-
-    from rvojax.networks import init_params
     from rvojax.policy import save_policy
-    from rvojax.ppo import init_train_state
     from rvojax.training import selection
     from rvojax.training.cli import stored_config
 
@@ -50,10 +45,8 @@ def start_policy(run: Path, candidate: int, out: Path) -> tuple[object, int]:
         )
     if config.selection.extra_iterations:
         raise SystemExit(f"error: {run} chose inside a stage (selection.extra_iterations)")
-    last = config.stages[config.selection.stages - 1]
-    template = init_train_state(
-        last.ppo(config.ppo), init_params(config.network, jax.random.key(0), config.kappa)
-    )
+    # The driver's template for a kept learner: only its structure matters.
+    template = selection.fresh_train_state(config, selection.learner_key(config, candidate))
     state = selection.restore_chosen(run / "candidates", template, candidate)
     save_policy(out, state.params, config, extra={"run": str(run), "candidate": candidate})
     return config, int(state.iteration)
@@ -63,13 +56,14 @@ def probe_config(config, policy: Path, candidate: int, iteration: int):
     """The one-stage config that trains the stage after the selection from ``policy``
     at the learner's rate (module docstring)."""
     from rvojax.config import SelectionConfig
+    from rvojax.ppo import learning_rate_factor
 
     stage = config.stages[config.selection.stages]
     total = config.ppo.total_iterations
-    if stage.restart_schedule or not config.ppo.anneal_lr or iteration >= total:
-        left, scale = total, 1.0
-    else:
-        left, scale = round(total - 0.9 * iteration), 1.0 - 0.9 * iteration / total
+    scale = 1.0  # a stage on a schedule of its own, or past the anneal: nothing to fold
+    if not stage.restart_schedule and iteration < total:
+        scale = float(learning_rate_factor(config.ppo, iteration))
+    left = round(total * scale)
     return dataclasses.replace(
         config,
         name=f"{config.name}-probe",
@@ -94,8 +88,8 @@ def main() -> None:
     config, iteration = start_policy(args.run, args.candidate, args.out / "start")
     probe = probe_config(config, args.out / "start", args.candidate, iteration)
     probe = apply_overrides(probe, parse_overrides(args.overrides))
-    print(f"{args.run} candidate {args.candidate} at its iteration {iteration}: ", end="")
-    print(probe.stages[0].describe(), file=sys.stdout)
+    print(f"{args.run} candidate {args.candidate} at its iteration {iteration}: "
+          f"{probe.stages[0].describe()}")  # fmt: skip
     train(probe, args.out / "probe", resume=(args.out / "probe" / "config.json").exists())
 
 
