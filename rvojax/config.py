@@ -555,6 +555,14 @@ class TrainConfig:
         return unlimited(self) == unlimited(recorded.extended(extra))
 
 
+# The scene mixture of the default's stage 3 and of the fine-tunes: the share of each
+# other scene's episodes (the circle gets the rest) and the pool the random and obstacle
+# layouts are drawn from.
+SCENE_MIXTURE: dict[str, Any] = dict(
+    random_fraction=0.3, corridor_fraction=0.15, obstacle_fraction=0.15, layout_pool=4096
+)
+
+
 def default_config(**overrides: Any) -> TrainConfig:
     """rvojax's fast preset (what ``python train.py`` runs). One long function on
     purpose: every choice of the preset, with its reason, in one place.
@@ -563,24 +571,33 @@ def default_config(**overrides: Any) -> TrainConfig:
     faster or better on a CPU (README "Deviations"): many small PPO iterations (8 envs x
     64 steps) at a higher, annealed learning rate; a smaller network (GRU 64, MLPs
     128x128); collided robots are removed from the episode with a -10 reward instead of
-    restarting the whole episode; random scenario rotation; a long third stage with 10-20
-    robots in 16 environments at half the learning rate, trained with the evaluation's
-    safety margin, paid for by skipping minibatches of idle robot slots; validation (100
-    episodes) and the kept policies use a moving average of the parameters; three
-    candidate learners run stages 1-2 and the best by validation trains stage 3.
+    restarting the whole episode, and the collision step keeps the value of the state it
+    left (``PPOConfig.collision_bootstrap``); the observation judges the robot's velocity,
+    not its last command (``EnvParams.observation_judges_velocity``); random scenario
+    rotation; a long third stage with 10-20 robots in 16 environments at half the
+    learning rate, on a mixture of circle, random, corridor and obstacle scenes, 4 of the
+    16 environments under the authors' rules, trained with the evaluation's safety
+    margin, paid for by skipping minibatches of idle robot slots; validation (100 circle
+    and 100 random episodes) and the kept policies use a moving average of the
+    parameters; three candidate learners run stages 1-2 and the best by validation trains
+    stage 3.
 
     The run is a fixed number of iterations (3 x 900 for the candidates, then 1,000 of
     stage 3: 3,700), never a wall-time cap, so a slow or loaded machine trains the same
-    floats. The learning-rate schedule anneals over 4,900 iterations, the length the
-    shipped policy was trained with (its best checkpoint is iteration 2,800, stage-3
-    iteration 100, and it stayed the best over 1,200 more), so the first 3,700 iterations
-    are exactly that run's; ``python train.py --resume DIR --extend-iterations N``
-    continues stage 3.
+    floats. The learning-rate schedule anneals over 4,900 iterations, as in the
+    :func:`circles_config` recipe this one grew from (its shipped run was 4,900
+    iterations long), so a learner, which runs 1,900 of them, ends at 65 % of its initial
+    rate; ``python train.py --resume DIR --extend-iterations N`` continues stage
+    3.
     """
     train_env = EnvParams.train(
         reset_on_collision=False,
         remove_collided=True,
         reward=RewardParams(collision_penalty=-10.0),
+        # Judged against its own previous command, the deterministic mean beside parked
+        # robots cycles on the observation's r_e and turns in place until the episode
+        # times out (docs/method.md section 3).
+        observation_judges_velocity=True,
     )
     # Stage 3 observes with the evaluation's virtual radius but still counts a collision
     # at the training distance, so the policy visits (and learns to leave) the band
@@ -605,6 +622,13 @@ def default_config(**overrides: Any) -> TrainConfig:
             # Twice the batch once the crowd is large: the 20-robot validation rises in
             # fewer iterations, at 1.7x the time per iteration (docs/experiments.md).
             num_envs=16,
+            # The evaluation's scenes, not the circle alone: a stage 3 on circles leaves
+            # random 20-robot crowds far below the circle (docs/experiments.md).
+            **SCENE_MIXTURE,
+            # A quarter under the authors' rules and mu = 1.0, as the evaluation's
+            # authors' conditions: without them a fine-tune on this mixture lost that
+            # circle to their one-sided turn clip (docs/experiments.md).
+            authors_envs=4,
         ),
     )
     ppo = PPOConfig(
@@ -624,6 +648,10 @@ def default_config(**overrides: Any) -> TrainConfig:
         # about 50 iterations: with 8 x 64-step batches the learner's own parameters
         # swing by about 0.1 in 20-robot success from one validation to the next.
         ema_decay=0.98,
+        # A removed robot escapes every shaped penalty ahead of it: in dense mixed
+        # scenes a -10 collision costs less than the way round, and without this the
+        # mixed stage's success fell while its reward rose (docs/method.md section 6).
+        collision_bootstrap=True,
     )
     values: dict[str, Any] = dict(
         name="default",
@@ -632,7 +660,7 @@ def default_config(**overrides: Any) -> TrainConfig:
         network=NetworkConfig(gru_hidden=64, actor_hidden=(128, 128), critic_hidden=(128, 128)),
         ppo=ppo,
         stages=stages,
-        validation=ValidationConfig(every=100, episodes=100),
+        validation=ValidationConfig(every=100, episodes=100, scenario="circle,random"),
         # Three learners (seeds 0, 1, 2) through stages 1-2, the best by validation
         # continued: single runs of this recipe differ widely, and a learner's rank at the
         # end of stage 2 predicts its final rank; stages 1-2 cost about 7.5 minutes per
@@ -641,6 +669,25 @@ def default_config(**overrides: Any) -> TrainConfig:
     )
     values.update(overrides)
     return TrainConfig(**values)
+
+
+def circles_config(**overrides: Any) -> TrainConfig:
+    """The ``default`` recipe before its third stage met other scenes (the default until
+    2026-12-25, and the root of the shipped ``scenes`` -> ``refined`` -> ``steady``
+    fine-tunes): stage 3 on circles only, validated on circles, the observation judging
+    the last command, a collision step valued at zero.
+    """
+    base = default_config()
+    none = {field: type(value)(0) for field, value in SCENE_MIXTURE.items()}
+    circle_stage = dataclasses.replace(base.stages[2], **none, authors_envs=0)
+    circles = dataclasses.replace(
+        base,
+        name="circles",
+        stages=(*base.stages[:2], circle_stage),
+        ppo=dataclasses.replace(base.ppo, collision_bootstrap=False),
+        validation=dataclasses.replace(base.validation, scenario="circle"),
+    ).with_policy_fields(observation_judges_velocity=False)
+    return dataclasses.replace(circles, **overrides)
 
 
 def gpu_config(**overrides: Any) -> TrainConfig:
@@ -654,16 +701,23 @@ def gpu_config(**overrides: Any) -> TrainConfig:
     average spans about 10 iterations (each one is 64 of the default's), validation and
     checkpoints come every 10 iterations, there is no candidate selection (train seeds
     together with ``--sweep seeds=0:4`` instead), and the auto-reset draws 64 shared reset
-    states per step (``ppo.resets_per_step``) instead of one per environment. Runs
-    unchanged on a CPU, slowly
-    (BENCHMARKS.md "Scaling" gives the time per iteration).
+    states per step (``ppo.resets_per_step``) instead of one per environment, so no
+    stage-3 environment runs under the authors' rules (a shared reset state belongs to no
+    one environment). Runs unchanged on a CPU, slowly (BENCHMARKS.md "Scaling" gives the
+    time per iteration).
     """
     base = default_config()
     stage3 = base.stages[2]
     stages = (
         dataclasses.replace(base.stages[0], iterations=40),
         dataclasses.replace(base.stages[1], iterations=80),
-        dataclasses.replace(stage3, iterations=120, num_envs=64 * stage3.num_envs),
+        dataclasses.replace(
+            stage3,
+            iterations=120,
+            num_envs=64 * stage3.num_envs,
+            # Shared resets (below) carry no one environment's rules.
+            authors_envs=0,
+        ),
     )
     ppo = dataclasses.replace(
         base.ppo,
@@ -689,8 +743,8 @@ def gpu_config(**overrides: Any) -> TrainConfig:
 
 
 def scenes_config(**overrides: Any) -> TrainConfig:
-    """Fine-tune the shipped ``default`` policy on mixed scenes: 800 iterations of the
-    default's stage 3 (10-20 robots and its simulator settings) on 32 environments, twice
+    """Fine-tune the shipped ``circles`` policy on mixed scenes: 800 iterations of the
+    ``circles`` stage 3 (10-20 robots and its simulator settings) on 32 environments, twice
     the stage's 16, with 30 % of the episodes from the random scenario, 15 % from the
     randomised corridor, 15 % from the obstacle scene and the rest from the circle, 8 of
     the 32 environments under the authors'-simulator rules and their ``mu = 1.0``, at a
@@ -698,7 +752,7 @@ def scenes_config(**overrides: Any) -> TrainConfig:
     random episodes every 100 iterations. No candidate selection: there is one starting
     point.
     """
-    base = default_config()
+    base = circles_config()
     # Twice the stage's batch at the same rate and iteration count: random 20 robots
     # 0.71-0.73 over 500 held-out episodes on three seeds, against 0.62-0.68 from 16.
     num_envs = 2 * base.stages[2].num_envs
@@ -708,10 +762,7 @@ def scenes_config(**overrides: Any) -> TrainConfig:
         # at 20 robots in circle and random, and validation no longer drifts down.
         iterations=800,
         lr_scale=0.05,
-        random_fraction=0.3,
-        corridor_fraction=0.15,
-        obstacle_fraction=0.15,
-        layout_pool=4096,
+        **SCENE_MIXTURE,
         num_envs=num_envs,
         # A quarter of the environments under the authors' rules and mu = 1.0: without
         # them the fine-tune loses the authors'-conditions circle (20 robots 0.86 ->
@@ -720,7 +771,7 @@ def scenes_config(**overrides: Any) -> TrainConfig:
     )
     values: dict[str, Any] = dict(
         name="scenes",
-        init_policy="default",
+        init_policy="circles",
         stages=(stage,),
         ppo=dataclasses.replace(base.ppo, total_iterations=stage.iterations),
         selection=SelectionConfig(),
@@ -818,6 +869,7 @@ def smoke_config(**overrides: Any) -> TrainConfig:
 
 
 PRESETS = {
+    "circles": circles_config,
     "default": default_config,
     "gpu": gpu_config,
     "paper": paper_config,
@@ -829,11 +881,12 @@ PRESETS = {
 
 # One line per preset for ``train.py --help``; a test keeps it in step with PRESETS.
 PRESET_SUMMARIES = {
+    "circles": "the default before its third stage met other scenes; root of the fine-tunes",
     "default": "fast, tuned for a CPU; used when not given",
     "gpu": "the default recipe at 64x the batch, for an accelerator",
     "paper": "the authors' hyperparameters",
     "refined": "the shipped scenes policy fine-tuned twice more, handing over its final policy",
-    "scenes": "the shipped default fine-tuned on random, corridor and obstacle scenes",
+    "scenes": "the shipped circles policy fine-tuned on random, corridor and obstacle scenes",
     "smoke": "seconds, for testing",
     "steady": "the shipped refined policy fine-tuned observing its velocity, not its last command",
 }

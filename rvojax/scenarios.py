@@ -871,6 +871,12 @@ class PooledScenario:
     def num_discs(self) -> int:
         return self.base.num_discs
 
+    @property
+    def body_radius(self) -> float | None:
+        """The base's robot body radius (m), None for a base without one: the pool
+        holds the base's robots."""
+        return getattr(self.base, "body_radius", None)
+
     def layouts(self) -> tuple[Layout, Layout]:
         """``(pool, varying)``: the pooled layouts as NumPy arrays and, per field, a
         Python bool saying whether that field has the leading ``(size,)`` axis (fields

@@ -29,6 +29,7 @@ from rvojax.config import (
     StageConfig,
     TrainConfig,
     ValidationConfig,
+    circles_config,
     default_config,
     paper_config,
     preset,
@@ -43,7 +44,16 @@ from rvojax.training import selection
 
 
 def test_presets_are_registered():
-    assert set(PRESETS) == {"default", "gpu", "paper", "refined", "scenes", "smoke", "steady"}
+    assert set(PRESETS) == {
+        "circles",
+        "default",
+        "gpu",
+        "paper",
+        "refined",
+        "scenes",
+        "smoke",
+        "steady",
+    }
     assert set(PRESET_SUMMARIES) == set(PRESETS)
     for name, build in PRESETS.items():
         config = preset(name)
@@ -65,6 +75,9 @@ def test_gpu_preset_is_the_default_recipe_at_64x_the_batch():
             narrow.env,
         )
         assert wide_ppo.actor_lr == narrow_ppo.actor_lr
+        # The same scene mixture; shared resets leave no environment the authors' rules.
+        mixture = lambda s: (s.random_fraction, s.corridor_fraction, s.obstacle_fraction)
+        assert mixture(wide) == mixture(narrow) and wide.authors_envs == 0
         # About the default's number of Adam steps per stage, on 8x larger minibatches.
         steps = lambda s, p: s.iterations * p.epochs * p.minibatches
         assert 0.5 <= steps(wide, wide_ppo) / steps(narrow, narrow_ppo) <= 1.2
@@ -75,8 +88,8 @@ def test_gpu_preset_is_the_default_recipe_at_64x_the_batch():
 
 
 def test_scenes_preset_fine_tunes_the_shipped_policy_on_mixed_scenes():
-    scenes, base = preset("scenes"), default_config()
-    assert scenes.init_policy == "default" and len(scenes.stages) == 1
+    scenes, base = preset("scenes"), circles_config()
+    assert scenes.init_policy == "circles" and len(scenes.stages) == 1
     stage, stage3 = scenes.stages[0], base.stages[2]
     assert (stage.num_robots, stage.min_robots, stage.env) == (
         stage3.num_robots,
@@ -146,7 +159,7 @@ def test_with_policy_fields_sets_the_run_and_every_stage_env():
         default.with_policy_fields(dt=0.2)
     # Set on the run alone, the stage with its own env disagrees: one clear error.
     with pytest.raises(ConfigError, match=r"stages\[2\]\.env\.observation_judges_velocity"):
-        dataclasses.replace(default, env=default.env.replace(observation_judges_velocity=True))
+        dataclasses.replace(default, env=default.env.replace(observation_judges_velocity=False))
 
 
 def test_unknown_preset():
@@ -182,34 +195,59 @@ def test_paper_preset_is_the_authors_setting():
 def test_default_and_smoke_presets():
     default = default_config()
     assert default.ppo.update_mode == "joint" and default.ppo.normalize_advantages
-    assert default.ppo.bootstrap_truncation
+    assert default.ppo.bootstrap_truncation and default.ppo.collision_bootstrap
+    assert default.env.observation_judges_velocity
     # Three candidates (seeds 0-2) through stages 1-2, the chosen one through stage 3: a
     # fixed 3,700 iterations, no wall-time cap; each learner's learning-rate schedule
-    # spans 4,900 iterations (the shipped policy's run), of which it runs 1,900.
+    # spans 4,900 iterations (the circles recipe's shipped run), of which it runs 1,900.
     assert (default.seed, default.selection) == (0, SelectionConfig(candidates=3, stages=2))
     per_learner = sum(s.iterations for s in default.stages)
     assert per_learner == 1900 and default.ppo.total_iterations == 4900
     selection = sum(s.iterations for s in default.stages[:2])
     assert default.total_iterations == per_learner + 2 * selection == 3700
     assert default.max_minutes is None
-    # The shipped policy's config is this preset with a 4,000-iteration stage 3 and a
-    # 60-minute cap: the same floats for the 3,700 iterations both run.
-    shipped = read_policy("default")[1]
     assert default.continues(dataclasses.replace(default, max_minutes=60.0))
-    assert shipped.continues(default) and shipped.extended(0) == shipped
-    assert dataclasses.replace(default.extended(3000), max_minutes=60.0) == shipped
+    # Stages 1-2 on circles; stage 3 on the evaluation's scenes as well, a quarter of its
+    # environments under the authors' rules, validated in circle and random crowds.
+    assert all(s.shares() == (("circle", 1.0),) for s in default.stages[:2])
+    last = default.stages[-1]
+    assert (last.random_fraction, last.corridor_fraction, last.obstacle_fraction) == (
+        0.3,
+        0.15,
+        0.15,
+    )
+    assert last.layout_pool > 0 and 4 * last.authors_envs == last.num_envs
+    assert default.validation.scenarios == ("circle", "random")
     # The last stage observes with the evaluation's virtual radius but still counts a
     # collision at the training distance, so it visits states inside its safety margin.
-    last = default.stages[-1].env_params(default.env)
-    assert last.safety_margin == EnvParams.evaluation().safety_margin > default.env.safety_margin
-    assert last.collision_margin == default.env.collision_margin
-    assert last.action_scale == default.env.action_scale
+    last_env = last.env_params(default.env)
+    assert last_env.safety_margin == EnvParams.evaluation().safety_margin
+    assert last_env.safety_margin > default.env.safety_margin
+    assert last_env.collision_margin == default.env.collision_margin
+    assert last_env.policy_fields() == default.env.policy_fields()
     smoke = smoke_config()
     # A seconds-long run that still walks two stages, validates and checkpoints.
     assert len(smoke.stages) >= 2 and smoke.total_iterations <= 10
     assert smoke.validation.every <= smoke.total_iterations
     assert smoke.checkpoint_every <= smoke.stages[0].iterations
     assert smoke.network.gru_hidden <= 32 and smoke.ppo.num_envs <= 8
+
+
+def test_circles_preset_is_the_default_before_its_mixed_third_stage():
+    circles, default = circles_config(), default_config()
+    assert circles.name == "circles" and not circles.ppo.collision_bootstrap
+    assert circles.ppo == dataclasses.replace(default.ppo, collision_bootstrap=False)
+    assert circles.validation == dataclasses.replace(default.validation, scenario="circle")
+    assert all(s.shares() == (("circle", 1.0),) and not s.authors_envs for s in circles.stages)
+    assert not any(s.env_params(circles.env).observation_judges_velocity for s in circles.stages)
+    assert circles.stages[:2] == default.stages[:2]
+    same = ("network", "selection", "kappa", "seed", "total_iterations", "checkpoint_every")
+    assert all(getattr(circles, name) == getattr(default, name) for name in same)
+    # The shipped circles policy's config is this preset with a 4,000-iteration stage 3
+    # and a 60-minute cap: the same floats for the 3,700 iterations both run.
+    shipped = read_policy("circles")[1]
+    assert shipped.continues(circles) and shipped.extended(0) == shipped
+    assert dataclasses.replace(circles.extended(3000), max_minutes=60.0) == shipped
 
 
 def test_stage_scenarios():

@@ -15,7 +15,7 @@ import pytest
 
 from rvojax import EnvParams, Observation, ppo
 from rvojax import policy as pol
-from rvojax.config import default_config, preset, smoke_config
+from rvojax.config import circles_config, default_config, preset, smoke_config
 from rvojax.networks import ActorCritic, NetworkConfig
 from rvojax.policy import (
     POLICY_FILE,
@@ -171,15 +171,22 @@ def test_shipped_policies(tmp_path, params, monkeypatch):
 
 
 def test_shipped_default_comes_from_the_default_preset():
-    # README: the shipped policy is what `python train.py` (the default preset) produced:
-    # its run had a longer stage 3 and a 60-minute cap, the same floats up to the
-    # default's 3,700 iterations, and its best checkpoint lies within them.
+    # README: the shipped policy is what `python train.py --seed S` (the default preset
+    # at one of the seeds of its spread) produced: its best checkpoint by validation.
     policy = load_policy("default")
-    default = default_config()
-    assert policy.config.continues(default)
-    assert policy.config == default.extended(3000, max_minutes=60.0)
+    assert policy.config == default_config(seed=policy.config.seed)
     assert "validation" in policy.extra
-    assert policy.extra["iteration"] <= default.total_iterations
+    assert policy.extra["iteration"] <= policy.config.total_iterations
+
+
+def test_shipped_circles_comes_from_the_circles_preset():
+    # Its run had a longer stage 3 and a 60-minute cap: the same floats up to the
+    # preset's 3,700 iterations, and its best checkpoint lies within them.
+    policy = load_policy("circles")
+    circles = circles_config()
+    assert policy.config.continues(circles)
+    assert policy.config == circles.extended(3000, max_minutes=60.0)
+    assert policy.extra["iteration"] <= circles.total_iterations
 
 
 @pytest.mark.parametrize("name", ["scenes", "refined", "steady"])

@@ -476,17 +476,19 @@ def test_controller_carries_its_command_and_stops_at_the_goal(exported):
     expected = runtime.observe(robot, ahead, exported.constants, exported.kappa)
     for got, want in zip(controller.last.observation, expected, strict=True):
         np.testing.assert_array_equal(got, want)
-    # r_e: a command toward the robot 0.9 m ahead expects a collision, one across not.
-    toward, across = (
-        runtime.observe(
-            runtime.RobotState.make([0.1, 0.0], 0.0, [1.0, 0.0], [3.0, 0.0], 0.2, command),
-            ahead,
-            exported.constants,
-            exported.kappa,
-        ).neighbours[-1, 7]
-        for command in ([1.0, 0.0], [0.0, 1.0])
-    )
-    assert toward == pytest.approx(1.0 / (0.3 / 1.0 + 0.2)) and across == 0.0
+
+    # r_e: a command toward the robot 0.9 m ahead expects a collision, one across not;
+    # a policy judging its velocity (moving toward it) sees the collision either way.
+    def r_e(command, judges_velocity):
+        constants = dataclasses.replace(
+            exported.constants, observation_judges_velocity=judges_velocity
+        )
+        state = runtime.RobotState.make([0.1, 0.0], 0.0, [1.0, 0.0], [3.0, 0.0], 0.2, command)
+        return runtime.observe(state, ahead, constants, exported.kappa).neighbours[-1, 7]
+
+    collision = pytest.approx(1.0 / (0.3 / 1.0 + 0.2))
+    assert r_e([1.0, 0.0], False) == collision and r_e([0.0, 1.0], False) == 0.0
+    assert r_e([1.0, 0.0], True) == collision == r_e([0.0, 1.0], True)
     assert controller.step([2.95, 0.0], 0.0, [0.5, 0.0], [3.0, 0.0]) == (0.0, 0.0)
     assert controller.last.arrived
     controller.reset()

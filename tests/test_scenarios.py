@@ -627,6 +627,9 @@ def test_pooled_scenario_value_semantics():
     np.testing.assert_array_equal(lay.start, pool.start[i])
     np.testing.assert_array_equal(lay.heading, pool.heading[i])
     PooledScenario(CorridorScenario(num_robots=2), size=2, augment=False)  # any base
+    # Its robots are the base's: an export reads the training body radius through it.
+    wide = RandomScenario(num_robots=3, size=4.0, body_radius=0.25)
+    assert PooledScenario(wide, size=2).body_radius == 0.25 == wide.body_radius
 
 
 def test_pooled_scenario_in_the_auto_reset():

@@ -177,13 +177,6 @@ def test_help_documents_every_flag(capsys):
     for name in PRESETS:
         assert f"{name} (" in preset_action.help, name
     for word in (
-        "default",
-        "gpu",
-        "paper",
-        "refined",
-        "scenes",
-        "smoke",
-        "steady",
         "FIELD=VALUE",
         "ppo.actor_lr",
         "--resume",
