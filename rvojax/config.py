@@ -610,6 +610,7 @@ def default_config(**overrides: Any) -> TrainConfig:
         goal_tolerance=evaluation.goal_tolerance,
         max_steps=200,
     )
+    stage3_envs = 16
     stages = (
         StageConfig(num_robots=4, iterations=300),
         StageConfig(num_robots=10, iterations=600),
@@ -621,14 +622,14 @@ def default_config(**overrides: Any) -> TrainConfig:
             env=stage3_env,
             # Twice the batch once the crowd is large: the 20-robot validation rises in
             # fewer iterations, at 1.7x the time per iteration (docs/experiments.md).
-            num_envs=16,
+            num_envs=stage3_envs,
             # The evaluation's scenes, not the circle alone: a stage 3 on circles leaves
             # random 20-robot crowds far below the circle (docs/experiments.md).
             **SCENE_MIXTURE,
             # A quarter under the authors' rules and mu = 1.0, as the evaluation's
             # authors' conditions: without them a fine-tune on this mixture lost that
             # circle to their one-sided turn clip (docs/experiments.md).
-            authors_envs=4,
+            authors_envs=stage3_envs // 4,
         ),
     )
     ppo = PPOConfig(
