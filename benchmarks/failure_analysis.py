@@ -25,6 +25,7 @@ reward per step over that window of the stalled and of the moving ones.
     python benchmarks/failure_analysis.py                          # default, circle, 20 robots
     python benchmarks/failure_analysis.py --policy orca --scenario random --robots 14
     python benchmarks/failure_analysis.py --policy refined --scenario corridor --robots 10
+    python benchmarks/failure_analysis.py --scenario random --conditions authors
     python benchmarks/failure_analysis.py --safety-margin 0.3      # an evaluation probe
 """
 
@@ -248,15 +249,21 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100, help="episodes (protocol: 100)")
     parser.add_argument("--seed", type=int, default=0, help="episode seed (eval.py's --seed)")
     parser.add_argument(
+        "--conditions",
+        default="physical",
+        choices=("physical", "authors"),
+        help="simulator conditions, as eval.py --conditions (authors: also the 9 m random square)",
+    )
+    parser.add_argument(
         "--safety-margin", type=float, default=None, help="override R_c - body (m); a probe"
     )
     args = parser.parse_args()
 
-    policy = resolve_policy(args.policy)
+    policy = resolve_policy(args.policy).under(args.conditions)
     params = policy.env_params
     if args.safety_margin is not None:
         params = params.replace(safety_margin=args.safety_margin)
-    scenario = build_scenario(args.scenario, args.robots)
+    scenario = build_scenario(args.scenario, args.robots, args.conditions)
     env = NavigationEnv(scenario, policy.kappa)
     controller = policy.make_controller(policy.params)
     keys = episode_keys(args.seed, args.scenario, args.robots, args.episodes)
@@ -326,6 +333,7 @@ def main() -> None:
             dict(
                 policy=args.policy,
                 scenario=args.scenario,
+                conditions=args.conditions,
                 robots=args.robots,
                 episodes=args.episodes,
                 safety_margin=params.safety_margin,
