@@ -414,8 +414,10 @@ def _summary(result: TrainResult, run_dir: Path, keeps_best: bool) -> str:
     the config's ``validation.keeps_best``)."""
     validated = result.best_score > -math.inf
     best = f"{result.best_score:.3f}" if validated else "n/a"
-    kept = "best" if validated and keeps_best else "final"
-    policy = run_dir / kept / "policy.npz"
+    policy = run_dir / "best" / "policy.npz"
+    # A fork's best score may come from before its selection, a best/ it never held.
+    if not (validated and keeps_best and policy.is_file()):
+        policy = run_dir / "final" / "policy.npz"
     line = (
         f"{'finished' if result.completed else 'stopped'} after {result.iterations} "
         f"iterations; best validation score {best}; policy: {policy}"

@@ -6,6 +6,9 @@ are refused before anything is written."""
 from __future__ import annotations
 
 import dataclasses
+import re
+import shutil
+from pathlib import Path
 
 import pytest
 
@@ -93,3 +96,17 @@ def test_a_run_without_selection_and_a_used_directory_are_refused(selected, refe
     with pytest.raises(CheckpointError, match="not empty"):
         fork_at_selection(selected, tmp_path / "used", CONFIG)
     assert (tmp_path / "used" / "notes.txt").read_text() == "mine"
+
+
+def test_the_summary_names_a_policy_the_fork_holds(selected, tmp_path, choose_second, helpers):
+    """A fork whose run kept no best/ from before its selection (its best came later)
+    and that stops before it validates holds no best/: the last line points at its final
+    policy."""
+    source, fork = tmp_path / "source", tmp_path / "fork"
+    shutil.copytree(selected, source)
+    shutil.rmtree(source / "best")
+    fork_at_selection(source, fork, CONFIG)
+    code, out, _ = helpers.run_main(["--resume", fork, "--max-iterations", 7, "--no-progress"])
+    assert code == 0 and not (fork / "best").exists()
+    (policy,) = re.findall(r"policy: (\S+?);", out)
+    assert Path(policy) == fork / "final" / "policy.npz" and Path(policy).is_file()
