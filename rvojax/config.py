@@ -197,8 +197,8 @@ class StageConfig:
 
     def describe(self) -> str:
         """``circle x10``, or the robot range and scene mixture, e.g. ``x10-20: circle
-        0.7, random 0.3``, the environments under the authors' rules and a restart of
-        the schedule if any."""
+        0.7, random 0.3``, a random square other than 10 m, the environments under the
+        authors' rules and a restart of the schedule if any."""
         robots = f"x{self.num_robots}"
         if self.min_robots is not None:
             robots = f"x{self.min_robots}-{self.num_robots}"
@@ -207,6 +207,8 @@ class StageConfig:
             text = f"circle {robots}"
         else:
             text = f"{robots}: " + ", ".join(f"{name} {p:g}" for name, p in shares)
+        if (self.random_fraction or self.obstacle_fraction) and self.random_size != 10.0:
+            text += f"; a {self.random_size:g} m random square"
         if self.random_parked and self.random_fraction:
             text += f"; up to {self.random_parked} random robots parked at the start"
         if self.authors_envs:

@@ -304,6 +304,13 @@ def test_stage_scene_mixture():
     assert [type(s) for s in pair.scenarios] == [CircleScenario, RandomScenario]
     assert pair.scenarios[1].num_discs == OBSTACLE_DISCS
     assert StageConfig(num_robots=10).describe() == "circle x10"
+    # A square other than the scenario's own 10 m is named, and only where it is used.
+    dense = StageConfig(num_robots=12, random_fraction=0.5, random_size=9.0, layout_pool=64)
+    assert dense.describe() == "x12: circle 0.5, random 0.5; a 9 m random square"
+    assert dense.scenario().scenarios[1] == PooledScenario(
+        RandomScenario(num_robots=12, size=9.0), size=64
+    )
+    assert StageConfig(num_robots=10, random_size=9.0).describe() == "circle x10"
 
 
 def test_stage_authors_envs():
