@@ -11,6 +11,11 @@ and the stages before the selection, unchanged, are not trained again. So a vari
 recipe's last stage gets the seed spread of whole runs at the cost of that stage; the
 fork of an unchanged config repeats ``RUN``'s own later stages iteration for iteration
 (on the machine and versions the resume is bit-exact on).
+
+The best score so far is the run's at its selection; its ``best/`` policy comes along
+only if the run still holds that one (a run's later best replaces it), so a fork whose
+later stages never beat that score hands over ``final/``, as a run directory without
+``best/`` does.
 """
 
 from __future__ import annotations
