@@ -207,7 +207,9 @@ class StageConfig:
             text = f"circle {robots}"
         else:
             text = f"{robots}: " + ", ".join(f"{name} {p:g}" for name, p in shares)
-        if (self.random_fraction or self.obstacle_fraction) and self.random_size != 10.0:
+        if (self.random_fraction or self.obstacle_fraction) and (
+            self.random_size != StageConfig.random_size
+        ):
             text += f"; a {self.random_size:g} m random square"
         if self.random_parked and self.random_fraction:
             text += f"; up to {self.random_parked} random robots parked at the start"

@@ -30,7 +30,7 @@ from typing import Any
 import jax.numpy as jnp
 
 from rvojax.config import TrainConfig
-from rvojax.policy import CheckpointError, read_policy
+from rvojax.policy import POLICY_FILE, CheckpointError, read_policy
 from rvojax.training import selection
 from rvojax.training.checkpoints import save_training_checkpoint
 from rvojax.training.legs import leg_template
@@ -62,14 +62,16 @@ def check_fork(config: TrainConfig, forked: TrainConfig) -> None:
         )
 
 
-def _selection_point(run: Path) -> tuple[list[str], dict[str, Any]]:
-    """The metrics log's lines up to and including the selection record, and that record."""
-    lines = (run / "metrics.jsonl").read_text().splitlines()
-    for index, line in enumerate(lines):
-        record = json.loads(line) if line.strip() else {}
-        if "selection" in record:
-            return lines[: index + 1], record
-    raise CheckpointError(f"{run}/metrics.jsonl has no selection record: the run has not chosen")
+def _selection_point(run: RunDirectory) -> tuple[list[str], list[dict[str, Any]]]:
+    """The metrics log's lines up to and including the selection record, and those
+    records parsed (the selection record last)."""
+    lines, records = [], []
+    for line in run.metrics.read_text().splitlines():
+        lines.append(line)
+        records.append(json.loads(line) if line.strip() else {})
+        if "selection" in records[-1]:
+            return lines, records
+    raise CheckpointError(f"{run.metrics} has no selection record: the run has not chosen")
 
 
 def fork_at_selection(run: str | Path, out: str | Path, config: TrainConfig) -> RunProgress:
@@ -80,13 +82,13 @@ def fork_at_selection(run: str | Path, out: str | Path, config: TrainConfig) -> 
       ConfigError: ``config`` changes more than the stages after the selection.
       CheckpointError: ``run`` is no run past its selection, or ``out`` is not empty.
     """
-    run, out = Path(run), Path(out)
-    require_directory(run)
-    check_fork(stored_config(run), config)
-    if out.exists() and any(out.iterdir()):
-        raise CheckpointError(f"{out} is not empty: a fork needs a new directory")
-    lines, chosen = _selection_point(run)
-    records = [json.loads(line) for line in lines if line.strip()]
+    source, destination = RunDirectory(Path(run)), RunDirectory(Path(out))
+    require_directory(source.path)
+    check_fork(stored_config(source.path), config)
+    if destination.path.exists() and any(destination.path.iterdir()):
+        raise CheckpointError(f"{destination.path} is not empty: a fork needs a new directory")
+    lines, records = _selection_point(source)
+    chosen = records[-1]
     progress = RunProgress(
         leg=next(i for i in range(len(config.legs)) if selection.takes_over(config.legs, i)),
         iteration=int(chosen["iteration"]),
@@ -94,16 +96,15 @@ def fork_at_selection(run: str | Path, out: str | Path, config: TrainConfig) -> 
         best_score=max((r["score"] for r in records if "score" in r), default=-math.inf),
         wall_s=float(chosen["wall_s"]),
     )
-    destination = RunDirectory(out)
-    out.mkdir(parents=True, exist_ok=True)
+    destination.create()
     destination.write_config(config)
-    (out / "metrics.jsonl").write_text("\n".join(lines) + "\n")
-    shutil.copytree(run / "candidates", destination.candidates)
+    destination.metrics.write_text("\n".join(lines) + "\n")
+    shutil.copytree(source.candidates, destination.candidates)
     # The run's best/ from before its selection (a later one is the run's own, not the
     # fork's); the fork's first better validation writes its own.
-    best = run / "best" / "policy.npz"
+    best = source.path / "best" / POLICY_FILE
     if best.is_file() and read_policy(best)[2].get("iteration", math.inf) <= progress.iteration:
-        shutil.copytree(run / "best", out / "best")
+        shutil.copytree(best.parent, destination.path / "best")
     # At a leg boundary a resume takes only the step count from the checkpoint's runner
     # and restores the chosen learner from candidates/ (legs.start_runner).
     learner = selection.fresh_train_state(config, selection.learner_key(config, 0))
